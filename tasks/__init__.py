@@ -1,0 +1,64 @@
+"""dm-control suite tasks on MJX.
+
+    import tasks
+    tasks.names()                      # ['acrobot-swingup', ...]
+    task = tasks.load("cartpole-swingup")
+    state = task.reset(jax.random.key(0)); state = task.step(state, action)
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from tasks.base import ModelEdit, State, Task
+
+# name -> (module, class). Modules are imported on first use.
+_REGISTRY: dict[str, tuple[str, str]] = {
+    "acrobot-swingup": ("tasks.acrobot", "Swingup"),
+    "ball_in_cup-catch": ("tasks.ball_in_cup", "Catch"),
+    "cartpole-balance": ("tasks.cartpole", "Balance"),
+    "cartpole-swingup": ("tasks.cartpole", "Swingup"),
+    "cheetah-run": ("tasks.cheetah", "Run"),
+    "finger-spin": ("tasks.finger", "Spin"),
+    "finger-turn_easy": ("tasks.finger", "TurnEasy"),
+    "hopper-stand": ("tasks.hopper", "Stand"),
+    "hopper-hop": ("tasks.hopper", "Hop"),
+    "pendulum-swingup": ("tasks.pendulum", "Swingup"),
+    "point_mass-easy": ("tasks.point_mass", "Easy"),
+    "reacher-easy": ("tasks.reacher", "Easy"),
+    "reacher-hard": ("tasks.reacher", "Hard"),
+    "walker-stand": ("tasks.walker", "Stand"),
+    "walker-walk": ("tasks.walker", "Walk"),
+    "walker-run": ("tasks.walker", "Run"),
+}
+
+_CACHE: dict[str, Task] = {}
+
+
+class UnknownTaskError(KeyError):
+    """Raised by `load` for a name that is not a registered task."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+def names() -> list[str]:
+    """Registered task names, ``domain-task`` as in dm-control."""
+    return sorted(_REGISTRY)
+
+
+def task_class(name: str) -> type[Task]:
+    if name not in _REGISTRY:
+        raise UnknownTaskError(f"unknown task {name!r}; known tasks: {', '.join(names())}")
+    module, cls = _REGISTRY[name]
+    return getattr(importlib.import_module(module), cls)
+
+
+def load(name: str) -> Task:
+    """The task ``name`` (one instance per process: building the MJX model is not free)."""
+    if name not in _CACHE:
+        _CACHE[name] = task_class(name)()
+    return _CACHE[name]
+
+
+__all__ = ["ModelEdit", "State", "Task", "UnknownTaskError", "load", "names", "task_class"]

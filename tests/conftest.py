@@ -1,0 +1,14 @@
+"""Test configuration: JAX's persistent compilation cache (tests only; the library sets no flags)."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+import jax
+
+_CACHE = pathlib.Path(os.environ.get("STMAX_TEST_JAX_CACHE", pathlib.Path(__file__).parents[1] / ".jax_cache"))
+_CACHE.mkdir(parents=True, exist_ok=True)
+jax.config.update("jax_compilation_cache_dir", str(_CACHE))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

@@ -1,0 +1,102 @@
+"""Every task against dm-control itself.
+
+1. Reward and observation: dm-control's own environment runs under random actions; at many visited
+   states (after ``physics.forward()``) its ``get_reward``/``get_observation`` are compared with the
+   MJX task's on ``state_from_dm_control``. Tolerance: 1e-4 relative (``rtol``) with a 1e-5 absolute
+   floor for entries near zero (float32 MJX against float64 dm-control).
+2. Divergence: from the same visited states both step ``DIVERGENCE_STEPS`` agent steps with the same
+   actions; the observation divergence stays within the task's measured ``divergence_tolerance``.
+3. Initial states: moments of the reset observation match dm-control's ``initialize_episode``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from dm_control.rl.control import flatten_observation
+
+import tasks
+from tasks.base import DIVERGENCE_STEPS
+
+RTOL, ATOL = 1e-4, 1e-5
+N_STEPS = 120        # random-action steps of each dm-control episode
+CHECK_EVERY = 4      # compare reward/observation at every 4th visited state
+DIVERGE_AT = (20, 60, 100)
+N_RESETS = 256
+
+
+def _dm_obs(env) -> tuple[np.ndarray, float]:
+    env.physics.forward()
+    obs = flatten_observation(env.task.get_observation(env.physics))["observations"]
+    return np.asarray(obs, np.float64), float(env.task.get_reward(env.physics))
+
+
+@functools.cache
+def _rollout_fn(name: str):
+    task = tasks.load(name)
+
+    def rollout(state, actions):
+        def body(s, a):
+            s = task.step(s, a)
+            return s, s.obs
+        return jax.lax.scan(body, state, actions)[1]
+
+    return jax.jit(rollout)
+
+
+@pytest.mark.parametrize("name", tasks.names())
+def test_reward_observation_and_divergence(name):
+    task = tasks.load(name)
+    env = task.dm_control_env(seed=1)
+    env.reset()
+    rng = np.random.default_rng(0)
+    lo, hi = task.action_low, task.action_high
+    actions = rng.uniform(lo, hi, size=(N_STEPS + DIVERGENCE_STEPS, task.action_size))
+    worst_rel = 0.0
+    divergence = {}
+    pending = {}
+    for t in range(N_STEPS + DIVERGENCE_STEPS):
+        if t % CHECK_EVERY == 0 or t in DIVERGE_AT:
+            obs, rew = _dm_obs(env)
+            state = task.state_from_dm_control(env.physics, step=t)
+            np.testing.assert_allclose(np.asarray(state.obs), obs, rtol=RTOL, atol=ATOL,
+                                       err_msg=f"{name}: observation at step {t}")
+            np.testing.assert_allclose(float(state.reward), rew, rtol=RTOL, atol=ATOL,
+                                       err_msg=f"{name}: reward at step {t}")
+            np.testing.assert_allclose(np.asarray(task.observation(state)), obs, rtol=RTOL, atol=ATOL)
+            worst_rel = max(worst_rel, float(np.max(np.abs(np.asarray(state.obs) - obs) / (1 + np.abs(obs)))))
+            if t in DIVERGE_AT:
+                pending[t] = _rollout_fn(name)(state, jnp.asarray(actions[t:t + DIVERGENCE_STEPS], jnp.float32))
+        if t - DIVERGENCE_STEPS + 1 in pending:
+            start = t - DIVERGENCE_STEPS + 1
+            env.step(actions[t])
+            obs, _ = _dm_obs(env)
+            mjx_obs = np.asarray(pending.pop(start))[-1]
+            divergence[start] = float(np.max(np.abs(mjx_obs - obs) / (1 + np.abs(obs))))
+            continue
+        env.step(actions[t])
+    assert divergence, "no divergence check ran"
+    worst = max(divergence.values())
+    print(f"{name}: obs rel err {worst_rel:.2e}, {DIVERGENCE_STEPS}-step divergence {worst:.2e}")
+    assert worst <= task.divergence_tolerance, (
+        f"{name}: {DIVERGENCE_STEPS}-step divergence {divergence} exceeds {task.divergence_tolerance}")
+
+
+@pytest.mark.parametrize("name", tasks.names())
+def test_initial_state_distribution(name):
+    task = tasks.load(name)
+    env = task.dm_control_env(seed=2)
+    dm = np.stack([flatten_observation(env.reset().observation)["observations"] for _ in range(N_RESETS)])
+    keys = jax.random.split(jax.random.key(3), N_RESETS)
+    ours = np.asarray(jax.jit(jax.vmap(task.reset))(keys).obs, np.float64)
+    assert ours.shape == dm.shape
+    se = np.sqrt((dm.var(0) + ours.var(0)) / N_RESETS)
+    np.testing.assert_array_less(np.abs(ours.mean(0) - dm.mean(0)), 5 * se + 1e-4,
+                                 err_msg=f"{name}: mean of the initial observation")
+    spread = dm.std(0) > 1e-3
+    ratio = ours.std(0)[spread] / dm.std(0)[spread]
+    assert np.all((ratio > 0.75) & (ratio < 1.33)), f"{name}: std ratio {ratio}"
