@@ -247,6 +247,11 @@ class Task:
         del physics
         return self.default_aux()
 
+    def prepare_render_model(self, mj_model: mujoco.MjModel, aux: dict[str, np.ndarray]) -> None:
+        """Write the aux back into a (copy of the) C model before rendering, e.g. the target's
+        position that dm-control keeps in ``model.geom_pos``. Default: nothing to write."""
+        del mj_model, aux
+
     # -- shared machinery -----------------------------------------------------------------------
 
     @property
