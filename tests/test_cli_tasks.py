@@ -1,0 +1,34 @@
+"""``stmax tasks``: JSON output matches each task's ``describe()``; the table has a row per task."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+import tasks
+from stmax_mjx import cli
+
+
+def test_tasks_json(capsys):
+    assert cli.main(["tasks", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["name"] for r in rows] == tasks.names()
+    for row in rows:
+        assert row == tasks.load(row["name"]).describe()
+
+
+def test_tasks_table(capsys):
+    assert cli.main(["tasks"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    header, rule, rows = lines[0], lines[1], lines[2:]
+    assert header.split() == ["task", "obs", "act", "control", "dt", "substeps", "episode"]
+    assert set(rule) == {"-"}
+    assert len(rows) == len(tasks.names())
+    for line, name in zip(rows, tasks.names(), strict=True):
+        fields = line.split()
+        d = tasks.load(name).describe()
+        assert fields[0] == name
+        assert [int(fields[1]), int(fields[2])] == [d["obs_size"], d["action_size"]]
+        assert float(fields[3]) == pytest.approx(d["control_timestep"], rel=1e-3)
+        assert [int(fields[4]), int(fields[5])] == [d["n_substeps"], d["episode_length"]]
