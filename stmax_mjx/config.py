@@ -1,0 +1,386 @@
+"""Typed run configuration, loaded from YAML and validated before anything compiles.
+
+A run's config is `configs/defaults.yaml`, overlaid with `configs/<task>.yaml`, then an optional
+``--config FILE``, then a preset (``cpu`` or ``gpu``, each file may define both under ``presets:``),
+then ``--set key=value`` overrides (dotted keys, YAML values). Every key is a field of the frozen
+dataclasses below; an unknown key, a wrong type or an impossible value is a `ConfigError` naming
+the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import types
+import typing
+from typing import Any, Literal
+
+import yaml
+
+CONFIG_DIR = pathlib.Path(__file__).resolve().parents[1] / "configs"
+PRESETS = ("cpu", "gpu")
+
+
+class ConfigError(ValueError):
+    """A config key is unknown, has the wrong type, or an impossible value."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    num_envs: int = 2048
+    """Parallel training environments per seed (E)."""
+    reset_pool: int = 0
+    """Initial states drawn once per run to restart ended episodes from (0: max(num_envs, 256))."""
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig:
+    policy_hidden: tuple[int, ...] = (32, 32, 32, 32)
+    """Hidden layer sizes of the proposal (actor) MLP."""
+    value_hidden: tuple[int, ...] = (256, 256, 256, 256, 256)
+    """Hidden layer sizes of the critic MLP."""
+    activation: Literal["swish", "tanh", "relu", "elu"] = "swish"
+    """Hidden activation of both networks."""
+    init_log_std: float = 0.0
+    """Initial log standard deviation of the Gaussian before the tanh squash."""
+    min_std: float = 0.001
+    """Lower bound added to the softplus-parametrised standard deviation."""
+    state_dependent_std: bool = True
+    """Std is an output of the actor (True) or a free parameter vector (False)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    num_steps: int = 30
+    """Rollout length T per iteration (agent steps per env)."""
+    num_epochs: int = 16
+    """Passes over each rollout batch."""
+    num_minibatches: int = 32
+    """Minibatches per epoch; must divide num_envs * num_steps."""
+    learning_rate: float = 1e-3
+    """Adam learning rate (peak, if a schedule is used)."""
+    lr_schedule: Literal["constant", "linear"] = "constant"
+    """Learning-rate schedule over the run."""
+    gamma: float = 0.995
+    """Discount."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    clip_eps: float = 0.3
+    """PPO ratio clipping."""
+    vf_coef: float = 0.5
+    """Value loss coefficient."""
+    ent_coef: float = 1e-2
+    """Entropy bonus coefficient."""
+    max_grad_norm: float = 1.0
+    """Global-norm gradient clipping."""
+    reward_scaling: float = 10.0
+    """Rewards are multiplied by this before GAE and the value loss."""
+    normalize_obs: bool = True
+    """Running mean/variance observation normalisation."""
+    normalize_advantages: bool = True
+    """Per-minibatch advantage normalisation."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    every: int = 10
+    """Evaluate every this many iterations (and after the last); 0 disables evaluation."""
+    num_envs: int = 128
+    """Evaluation episodes per seed and per mode (full episodes from fresh resets)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    total_env_steps: int = 60_000_000
+    """Env steps per seed; rounded up to whole iterations."""
+    seed: int = 0
+    """Seed of the first run; seed i of --seeds N uses seed + i."""
+    num_seeds: int = 1
+    """Independent runs vmapped in one process."""
+    checkpoint_every: int = 50
+    """Write a checkpoint every this many iterations (and after the last)."""
+    keep_checkpoints: int = 3
+    """How many checkpoints to keep (the newest)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TreeConfig:
+    depth: int = 0
+    """SoftTreeMax depth d; 0 is plain Gaussian PPO."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    task: str = "cartpole-balance"
+    """Task name, ``domain-task`` (see ``stmax tasks``)."""
+    env: EnvConfig = EnvConfig()
+    network: NetworkConfig = NetworkConfig()
+    ppo: PPOConfig = PPOConfig()
+    tree: TreeConfig = TreeConfig()
+    eval: EvalConfig = EvalConfig()
+    train: TrainConfig = TrainConfig()
+
+    @property
+    def batch_size(self) -> int:
+        """Transitions per iteration and seed (E * T)."""
+        return self.env.num_envs * self.ppo.num_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.batch_size // self.ppo.num_minibatches
+
+    @property
+    def num_iterations(self) -> int:
+        return max(1, -(-self.train.total_env_steps // self.batch_size))
+
+
+# -- dict <-> dataclass with checking ----------------------------------------------------------
+
+
+def _check_value(key: str, tp: Any, value: Any) -> Any:
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        choices = typing.get_args(tp)
+        if value not in choices:
+            raise ConfigError(f"{key}: {value!r} is not one of {list(choices)}")
+        return value
+    if origin in (tuple, list):
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        (elem,) = typing.get_args(tp)[:1]
+        return tuple(_check_value(f"{key}[{i}]", elem, v) for i, v in enumerate(value))
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _check_value(key, inner, value)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    raise TypeError(f"{key}: unsupported field type {tp}")
+
+
+def _from_dict(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: expected a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(
+            f"unknown config key {prefix}{unknown[0]!s}; known keys under "
+            f"{prefix.rstrip('.') or 'the top level'}: {', '.join(sorted(fields))}"
+        )
+    kwargs = {}
+    for name, value in data.items():
+        tp = hints[name]
+        if dataclasses.is_dataclass(tp):
+            kwargs[name] = _from_dict(tp, value, f"{prefix}{name}.")
+        else:
+            kwargs[name] = _check_value(f"{prefix}{name}", tp, value)
+    default = cls()
+    return dataclasses.replace(default, **kwargs)
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain nested dict (tuples as lists), as written to a run's ``config.yaml``."""
+    out = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out[f.name] = to_dict(v)
+        elif isinstance(v, tuple):
+            out[f.name] = list(v)
+        else:
+            out[f.name] = v
+    return out
+
+
+def merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """Recursive overlay of ``over`` on ``base`` (mappings merge, everything else replaces)."""
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def parse_set(items: list[str]) -> dict[str, Any]:
+    """``["ppo.gamma=0.99", "tree.branching=[16,4]"]`` -> nested dict (values parsed as YAML)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected key=value")
+        key, raw = item.split("=", 1)
+        try:
+            value = yaml.safe_load(raw) if raw != "" else ""
+        except yaml.YAMLError as e:
+            raise ConfigError(f"--set {key}: cannot parse value {raw!r}: {e}") from None
+        node = out
+        parts = key.strip().split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {key}: {p} is not a section")
+        node[parts[-1]] = value
+    return out
+
+
+def read_yaml(path: pathlib.Path | str) -> dict[str, Any]:
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    return data
+
+
+def _split_presets(data: dict[str, Any], source: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    data = dict(data)
+    presets = data.pop("presets", {}) or {}
+    if not isinstance(presets, dict) or set(presets) - set(PRESETS):
+        raise ConfigError(f"{source}: presets must be a mapping with keys among {list(PRESETS)}")
+    return data, presets
+
+
+def from_dict(data: dict[str, Any]) -> Config:
+    """Build and validate a `Config` from a nested dict (no presets)."""
+    cfg = _from_dict(Config, data)
+    validate(cfg)
+    return cfg
+
+
+def load(
+    task: str | None = None,
+    config_file: str | pathlib.Path | None = None,
+    overrides: list[str] | None = None,
+    preset: str | None = None,
+    config_dir: pathlib.Path = CONFIG_DIR,
+) -> Config:
+    """Resolve a run's config (see the module docstring for the order of the layers)."""
+    layers: list[tuple[str, dict[str, Any]]] = []
+    defaults = config_dir / "defaults.yaml"
+    if defaults.is_file():
+        layers.append((str(defaults), read_yaml(defaults)))
+    if task is not None:
+        task_file = config_dir / f"{task}.yaml"
+        if task_file.is_file():
+            layers.append((str(task_file), read_yaml(task_file)))
+        layers.append(("task argument", {"task": task}))
+    if config_file is not None:
+        layers.append((str(config_file), read_yaml(config_file)))
+    data: dict[str, Any] = {}
+    presets: dict[str, Any] = {}
+    for source, layer in layers:
+        layer, layer_presets = _split_presets(layer, source)
+        data = merge(data, layer)
+        presets = merge(presets, layer_presets)
+    if preset is not None and preset != "none":
+        if preset not in PRESETS:
+            raise ConfigError(f"--preset {preset!r}: expected one of {[*PRESETS, 'none']}")
+        data = merge(data, presets.get(preset, {}))
+    if overrides:
+        data = merge(data, parse_set(overrides))
+    return from_dict(data)
+
+
+def validate(cfg: Config) -> None:
+    """Impossible values, each reported with its key."""
+    import tasks
+
+    if cfg.task not in tasks.names():
+        raise ConfigError(f"task: unknown task {cfg.task!r}; known tasks: {', '.join(tasks.names())}")
+    positive = {
+        "env.num_envs": cfg.env.num_envs,
+        "ppo.num_steps": cfg.ppo.num_steps,
+        "ppo.num_epochs": cfg.ppo.num_epochs,
+        "ppo.num_minibatches": cfg.ppo.num_minibatches,
+        "train.total_env_steps": cfg.train.total_env_steps,
+        "train.num_seeds": cfg.train.num_seeds,
+        "train.checkpoint_every": cfg.train.checkpoint_every,
+        "train.keep_checkpoints": cfg.train.keep_checkpoints,
+        "ppo.learning_rate": cfg.ppo.learning_rate,
+        "ppo.reward_scaling": cfg.ppo.reward_scaling,
+        "network.min_std": cfg.network.min_std,
+    }
+    for key, value in positive.items():
+        if not value > 0:
+            raise ConfigError(f"{key}: must be > 0, got {value}")
+    non_negative = {
+        "env.reset_pool": cfg.env.reset_pool,
+        "eval.every": cfg.eval.every,
+        "ppo.vf_coef": cfg.ppo.vf_coef,
+        "ppo.ent_coef": cfg.ppo.ent_coef,
+        "ppo.max_grad_norm": cfg.ppo.max_grad_norm,
+        "tree.depth": cfg.tree.depth,
+        "train.seed": cfg.train.seed,
+    }
+    for key, value in non_negative.items():
+        if value < 0:
+            raise ConfigError(f"{key}: must be >= 0, got {value}")
+    if cfg.eval.every and cfg.eval.num_envs < 1:
+        raise ConfigError(f"eval.num_envs: must be >= 1 when evaluating, got {cfg.eval.num_envs}")
+    for key in ("ppo.gamma", "ppo.gae_lambda"):
+        value = getattr(cfg.ppo, key.split(".")[1])
+        if not 0 <= value <= 1:
+            raise ConfigError(f"{key}: must be in [0, 1], got {value}")
+    if not 0 < cfg.ppo.clip_eps < 1:
+        raise ConfigError(f"ppo.clip_eps: must be in (0, 1), got {cfg.ppo.clip_eps}")
+    if cfg.batch_size % cfg.ppo.num_minibatches:
+        raise ConfigError(
+            f"ppo.num_minibatches: {cfg.ppo.num_minibatches} does not divide the batch "
+            f"env.num_envs * ppo.num_steps = {cfg.env.num_envs} * {cfg.ppo.num_steps} = "
+            f"{cfg.batch_size}"
+        )
+    for key in ("network.policy_hidden", "network.value_hidden"):
+        sizes = getattr(cfg.network, key.split(".")[1])
+        if not sizes or any(s < 1 for s in sizes):
+            raise ConfigError(f"{key}: must be a non-empty list of positive sizes, got {list(sizes)}")
+    if cfg.tree.depth > 0:
+        raise ConfigError("tree.depth: SoftTreeMax (depth > 0) is not available yet; use 0")
+
+
+def dump(cfg: Config) -> str:
+    """YAML text of the resolved config (what ``config.yaml`` in a run directory holds)."""
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
+def field_docs(cls: type = Config, prefix: str = "") -> dict[str, str]:
+    """``{dotted key: one-line doc}`` from the attribute docstrings in this module's source."""
+    import ast
+    import inspect
+
+    docs: dict[str, str] = {}
+    tree = ast.parse(inspect.getsource(cls))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    for i, node in enumerate(body):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            name = node.target.id
+            tp = typing.get_type_hints(cls)[name]
+            if dataclasses.is_dataclass(tp):
+                docs.update(field_docs(tp, f"{prefix}{name}."))
+            elif i + 1 < len(body) and isinstance(body[i + 1], ast.Expr):
+                value = body[i + 1].value  # type: ignore[attr-defined]
+                if isinstance(value, ast.Constant) and isinstance(value.value, str):
+                    docs[f"{prefix}{name}"] = value.value
+    return docs

@@ -1,0 +1,266 @@
+"""Training runs: the run directory, the host loop around the jitted iteration, evaluation,
+metrics, checkpoints and resuming.
+
+A run directory holds:
+
+    config.yaml       the resolved config
+    metrics.jsonl     one JSON line per iteration ({"kind": "train", ...}) and per evaluation
+                      ({"kind": "eval", "mode": "mean"|"sample", ...})
+    metrics.csv       the train lines as CSV;  eval.csv  the eval lines as CSV
+    checkpoints/      ckpt_<iteration>.msgpack (see `stmax_mjx.checkpoint`)
+    summary.json      written at the end: final evaluation, env steps, wall time, speed
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import pathlib
+import shutil
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from stmax_mjx import checkpoint, config
+from stmax_mjx.ppo import PPO, TrainState
+
+EVAL_MODES = ("mean", "sample")
+_EVAL_SEED_OFFSET = 1_000_003
+
+
+class RunError(RuntimeError):
+    """A run directory cannot be used as asked (exists, missing, incomplete)."""
+
+
+def default_preset() -> str:
+    """``gpu`` when JAX sees an accelerator, else ``cpu``."""
+    return "cpu" if jax.default_backend() == "cpu" else "gpu"
+
+
+def seed_keys(cfg: config.Config) -> jax.Array:
+    return jax.vmap(jax.random.key)(cfg.train.seed + jnp.arange(cfg.train.num_seeds))
+
+
+def eval_keys(cfg: config.Config, iteration: int) -> jax.Array:
+    """Evaluation keys of ``iteration``, independent of the training randomness."""
+    base = jax.vmap(jax.random.key)(cfg.train.seed + _EVAL_SEED_OFFSET
+                                    + jnp.arange(cfg.train.num_seeds))
+    return jax.vmap(jax.random.fold_in, in_axes=(0, None))(base, iteration)
+
+
+class Trainer:
+    """Compiled functions of one config, shared by training, resuming and evaluation."""
+
+    def __init__(self, cfg: config.Config):
+        self.cfg = cfg
+        self.ppo = PPO(cfg)
+        self.init = jax.jit(jax.vmap(self.ppo.init))
+        donate = () if jax.default_backend() == "cpu" else (0,)  # CPU cannot donate buffers
+        self.iteration = jax.jit(jax.vmap(self.ppo.iteration), donate_argnums=donate)
+        self._evaluate = {
+            mode: jax.jit(jax.vmap(lambda ts, k, m=mode: self.ppo.evaluate(ts, k, m)))
+            for mode in EVAL_MODES
+        }
+
+    def evaluate(self, ts: TrainState, iteration: int) -> dict[str, np.ndarray]:
+        """``{mode: returns (seeds, eval.num_envs)}``."""
+        keys = eval_keys(self.cfg, iteration)
+        return {m: np.asarray(f(ts, keys)) for m, f in self._evaluate.items()}
+
+    def template(self) -> TrainState:
+        """A state of the right structure (for restoring checkpoints), without computing it."""
+        return jax.eval_shape(self.init, seed_keys(self.cfg))
+
+
+def eval_record(returns: np.ndarray, mode: str, iteration: int, env_steps: int,
+                elapsed: float) -> dict[str, Any]:
+    """Mean and spread of returns (seeds, envs) over envs and seeds."""
+    per_seed = returns.mean(axis=1)
+    return {
+        "kind": "eval", "iteration": iteration, "env_steps": env_steps, "time": elapsed,
+        "mode": mode,
+        "return_mean": float(returns.mean()), "return_std": float(returns.std()),
+        "return_min": float(returns.min()), "return_max": float(returns.max()),
+        "seed_std": float(per_seed.std()), "per_seed_mean": [float(x) for x in per_seed],
+        "episodes": int(returns.size),
+    }
+
+
+class MetricsLog:
+    """Appends to metrics.jsonl, metrics.csv (train) and eval.csv (eval)."""
+
+    TRAIN_CSV, EVAL_CSV, JSONL = "metrics.csv", "eval.csv", "metrics.jsonl"
+
+    def __init__(self, run_dir: pathlib.Path):
+        self.dir = run_dir
+
+    def write(self, record: dict[str, Any]) -> None:
+        with open(self.dir / self.JSONL, "a") as f:
+            f.write(json.dumps(record) + "\n")
+        name = self.EVAL_CSV if record["kind"] == "eval" else self.TRAIN_CSV
+        row = {k: v for k, v in record.items() if not isinstance(v, list)}
+        path = self.dir / name
+        new = not path.exists()
+        with open(path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            if new:
+                w.writeheader()
+            w.writerow(row)
+
+    def truncate(self, iteration: int) -> None:
+        """Drop records after ``iteration`` (a resumed run recomputes them)."""
+        records = read_metrics(self.dir)
+        for name in (self.JSONL, self.TRAIN_CSV, self.EVAL_CSV):
+            (self.dir / name).unlink(missing_ok=True)
+        for r in records:
+            if r["iteration"] <= iteration:
+                self.write(r)
+
+
+def read_metrics(run_dir: pathlib.Path | str) -> list[dict[str, Any]]:
+    path = pathlib.Path(run_dir) / MetricsLog.JSONL
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def load_run_config(run_dir: pathlib.Path | str) -> config.Config:
+    path = pathlib.Path(run_dir) / "config.yaml"
+    if not path.is_file():
+        raise RunError(f"{run_dir} is not a run directory (no config.yaml)")
+    return config.from_dict(config.read_yaml(path))
+
+
+def prepare_run_dir(out: pathlib.Path, force: bool) -> None:
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        if not force:
+            raise RunError(f"run directory {out} already exists; choose another --out, "
+                           f"continue it with --resume {out}, or pass --force to overwrite it")
+        if out.is_dir():
+            shutil.rmtree(out)
+        else:
+            out.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    probe = out / ".write-test"
+    try:
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise RunError(f"cannot write to {out}: {e}") from None
+
+
+def _mean_over_seeds(metrics: dict[str, jax.Array]) -> dict[str, float]:
+    out = {}
+    for k, v in metrics.items():
+        v = np.asarray(v, np.float64)
+        finite = v[np.isfinite(v)]
+        out[k] = float(finite.mean()) if finite.size else None
+    return out
+
+
+def _device_memory() -> int | None:
+    try:
+        stats = jax.devices()[0].memory_stats()
+    except Exception:
+        return None
+    return int(stats["peak_bytes_in_use"]) if stats and "peak_bytes_in_use" in stats else None
+
+
+def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
+          progress: bool = True, resume: bool = False, stop_after: int | None = None
+          ) -> dict[str, Any]:
+    """Train ``cfg`` into run directory ``out`` (or continue it with ``resume``).
+
+    ``stop_after``: stop after this many iterations of this call (for tests of resuming).
+    Returns the summary (also written to ``summary.json`` when the run completes).
+    """
+    out = pathlib.Path(out)
+    if resume:
+        cfg = load_run_config(out)
+    else:
+        prepare_run_dir(out, force)
+        (out / "config.yaml").write_text(config.dump(cfg))
+    trainer = Trainer(cfg)
+    log = MetricsLog(out)
+    ckpt_dir = out / "checkpoints"
+    meta = {"task": cfg.task, "num_seeds": cfg.train.num_seeds, "num_envs": cfg.env.num_envs}
+    t0 = time.perf_counter()
+    if resume:
+        path = checkpoint.find(ckpt_dir)
+        ts, ck_meta = checkpoint.load(path, trainer.template(), expect=meta)
+        start = int(ck_meta["iteration"])
+        log.truncate(start)
+        prior_time = float(ck_meta.get("time", 0.0))
+    else:
+        ts = trainer.init(seed_keys(cfg))
+        start, prior_time = 0, 0.0
+    n_iter = cfg.num_iterations
+    end = n_iter if stop_after is None else min(n_iter, start + stop_after)
+    steps_per_iter = cfg.batch_size
+    bar = _progress(progress, n_iter * steps_per_iter, start * steps_per_iter, cfg.task)
+    last_eval: float | None = None
+    compile_time = None
+    steady_time = 0.0
+    for it in range(start + 1, end + 1):
+        t_it = time.perf_counter()
+        ts, metrics = trainer.iteration(ts)
+        metrics = _mean_over_seeds(jax.device_get(metrics))
+        dt = time.perf_counter() - t_it
+        if compile_time is None:
+            compile_time = dt
+        else:
+            steady_time += dt
+        env_steps = it * steps_per_iter
+        elapsed = prior_time + time.perf_counter() - t0
+        record = {"kind": "train", "iteration": it, "env_steps": env_steps, "time": elapsed,
+                  "sps": steps_per_iter * cfg.train.num_seeds / dt, **metrics}
+        log.write(record)
+        if cfg.eval.every and (it % cfg.eval.every == 0 or it == n_iter):
+            returns = trainer.evaluate(ts, it)
+            for mode, r in returns.items():
+                log.write(eval_record(r, mode, it, env_steps, elapsed))
+            last_eval = float(returns["mean"].mean())
+        if it % cfg.train.checkpoint_every == 0 or it == end:
+            checkpoint.save(ckpt_dir, it, ts, {**meta, "env_steps": env_steps,
+                                               "time": prior_time + time.perf_counter() - t0},
+                            keep=cfg.train.keep_checkpoints)
+        if bar is not None:
+            bar.update(steps_per_iter)
+            post = {"sps": f"{record['sps']:.3g}"}
+            if metrics.get("train_return") is not None:
+                post["train"] = f"{metrics['train_return']:.1f}"
+            if last_eval is not None:
+                post["eval"] = f"{last_eval:.1f}"
+            bar.set_postfix(post, refresh=False)
+    if bar is not None:
+        bar.close()
+    wall = prior_time + time.perf_counter() - t0
+    done_iters = end - start
+    summary = {
+        "task": cfg.task, "iterations": end, "env_steps_per_seed": end * steps_per_iter,
+        "num_seeds": cfg.train.num_seeds, "wall_time_s": wall,
+        "first_iteration_s": compile_time,
+        "steps_per_s": (done_iters - 1) * steps_per_iter * cfg.train.num_seeds / steady_time
+        if done_iters > 1 and steady_time > 0 else None,
+        "device": jax.devices()[0].device_kind, "peak_device_bytes": _device_memory(),
+        "complete": end == n_iter,
+    }
+    evals = [r for r in read_metrics(out) if r["kind"] == "eval"]
+    if evals:
+        summary["final_eval"] = {r["mode"]: r for r in evals if r["iteration"] == evals[-1]["iteration"]}
+    if end == n_iter:
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _progress(enabled: bool, total: int, initial: int, desc: str):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit="step", unit_scale=True,
+                file=sys.stderr, mininterval=1.0, smoothing=0.1, dynamic_ncols=True)
