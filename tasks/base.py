@@ -116,7 +116,7 @@ def randomize_limited_and_rotational_joints(
     """
     keys = jax.random.split(key, mj_model.njnt)
     for j in range(mj_model.njnt):
-        jtype = mj_model.jnt_type[j]
+        jtype = int(mj_model.jnt_type[j])  # a numpy int is not `in` a tuple of mjtJoint
         adr = mj_model.jnt_qposadr[j]
         if jtype not in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
             raise NotImplementedError("ball and free joints are not supported")
@@ -214,6 +214,7 @@ class Task:
         self.action_high = np.where(limited, ctrlrange[:, 1], np.inf).astype(np.float32)
         self.action_size = int(self.mj_model.nu)
         self._data0 = mjx.make_data(self.model)
+        self.setup()
         dummy = self._obs_dict(self._data0, self.default_aux())
         self.observation_spec = {k: int(np.size(v)) for k, v in dummy.items()}
         self.obs_size = int(sum(self.observation_spec.values()))
