@@ -222,6 +222,10 @@ class Task:
 
     # -- to implement per task ------------------------------------------------------------------
 
+    def setup(self) -> None:
+        """Called once the model is built, before anything is computed: look up model indices
+        (``self.mj_model``) here. Default: nothing."""
+
     def initialize_episode(self, key: jax.Array) -> tuple[mjx.Data, dict[str, jax.Array]]:
         """Sample the episode's initial physics (already `forward`ed, see `data_from`) and aux."""
         raise NotImplementedError
