@@ -267,22 +267,28 @@ class PPO:
 
     # -- evaluation ---------------------------------------------------------------------------
 
-    def evaluate(self, ts: TrainState, key: jax.Array, mode: str) -> jax.Array:
-        """Returns (N,) of full episodes from fresh resets (N = eval.num_envs); ``mode`` is
-        ``sample`` (stochastic policy) or ``mean`` (deterministic)."""
+    def evaluate(self, ts: TrainState, key: jax.Array) -> dict[str, jax.Array]:
+        """Returns of full episodes from fresh resets, ``{"mean": (N,), "sample": (N,)}`` with
+        N = eval.num_envs: the deterministic policy (squashed mean) and the stochastic one, run
+        side by side in one scan of ``episode_length`` steps."""
         n = self.cfg.eval.num_envs
         k_reset, k_act = jax.random.split(key)
         state = jax.vmap(self.task.reset)(jax.random.split(k_reset, n))
+        state = jax.tree.map(lambda x: jnp.concatenate([x, x]), state)  # same starts, both modes
+        deterministic = jnp.arange(2 * n) < n
 
         def body(carry, k):
             state, ret, alive = carry
             obs = self._norm(ts.obs_stats, state.obs)
-            action, _, _ = self.act(ts.params, obs, k, mode)
+            mean, std = self.policy(ts.params, obs)
+            u = jnp.where(deterministic[:, None], mean,
+                          mean + std * jax.random.normal(k, mean.shape))
+            action = networks.squash(u, self.task.action_low, self.task.action_high)
             state = jax.vmap(self.task.step)(state, action)
             ret = ret + jnp.where(alive, state.reward, 0.0)
             return (state, ret, alive & ~state.done), None
 
-        carry0 = (state, jnp.zeros(n, jnp.float32), jnp.ones(n, bool))
+        carry0 = (state, jnp.zeros(2 * n, jnp.float32), jnp.ones(2 * n, bool))
         keys = jax.random.split(k_act, self.task.episode_length)
         (_, ret, _), _ = jax.lax.scan(body, carry0, keys)
-        return ret
+        return {"mean": ret[:n], "sample": ret[n:]}

@@ -61,15 +61,12 @@ class Trainer:
         self.init = jax.jit(jax.vmap(self.ppo.init))
         donate = () if jax.default_backend() == "cpu" else (0,)  # CPU cannot donate buffers
         self.iteration = jax.jit(jax.vmap(self.ppo.iteration), donate_argnums=donate)
-        self._evaluate = {
-            mode: jax.jit(jax.vmap(lambda ts, k, m=mode: self.ppo.evaluate(ts, k, m)))
-            for mode in EVAL_MODES
-        }
+        self._evaluate = jax.jit(jax.vmap(self.ppo.evaluate))
 
     def evaluate(self, ts: TrainState, iteration: int) -> dict[str, np.ndarray]:
-        """``{mode: returns (seeds, eval.num_envs)}``."""
-        keys = eval_keys(self.cfg, iteration)
-        return {m: np.asarray(f(ts, keys)) for m, f in self._evaluate.items()}
+        """``{mode: returns (seeds, eval.num_envs)}`` for the modes ``mean`` and ``sample``."""
+        out = self._evaluate(ts, eval_keys(self.cfg, iteration))
+        return {m: np.asarray(out[m]) for m in EVAL_MODES}
 
     def template(self) -> TrainState:
         """A state of the right structure (for restoring checkpoints), without computing it."""

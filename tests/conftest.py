@@ -7,7 +7,8 @@ import pathlib
 
 import jax
 
-_CACHE = pathlib.Path(os.environ.get("STMAX_TEST_JAX_CACHE", pathlib.Path(__file__).parents[1] / ".jax_cache"))
+_DEFAULT = pathlib.Path(__file__).parents[1] / ".jax_cache"
+_CACHE = pathlib.Path(os.environ.get("STMAX_TEST_JAX_CACHE", _DEFAULT))
 _CACHE.mkdir(parents=True, exist_ok=True)
 jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

@@ -68,7 +68,8 @@ def test_reward_observation_and_divergence(name):
             np.testing.assert_allclose(float(state.reward), rew, rtol=RTOL, atol=ATOL,
                                        err_msg=f"{name}: reward at step {t}")
             np.testing.assert_allclose(np.asarray(task.observation(state)), obs, rtol=RTOL, atol=ATOL)
-            worst_rel = max(worst_rel, float(np.max(np.abs(np.asarray(state.obs) - obs) / (1 + np.abs(obs)))))
+            rel = np.abs(np.asarray(state.obs) - obs) / (1 + np.abs(obs))
+            worst_rel = max(worst_rel, float(np.max(rel)))
             if t in DIVERGE_AT:
                 pending[t] = _rollout_fn(name)(state, jnp.asarray(actions[t:t + DIVERGENCE_STEPS], jnp.float32))
         if t - DIVERGENCE_STEPS + 1 in pending:
