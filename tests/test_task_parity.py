@@ -71,7 +71,8 @@ def test_reward_observation_and_divergence(name):
             rel = np.abs(np.asarray(state.obs) - obs) / (1 + np.abs(obs))
             worst_rel = max(worst_rel, float(np.max(rel)))
             if t in DIVERGE_AT:
-                pending[t] = _rollout_fn(name)(state, jnp.asarray(actions[t:t + DIVERGENCE_STEPS], jnp.float32))
+                acts = jnp.asarray(actions[t:t + DIVERGENCE_STEPS], jnp.float32)
+                pending[t] = _rollout_fn(name)(state, acts)
         if t - DIVERGENCE_STEPS + 1 in pending:
             start = t - DIVERGENCE_STEPS + 1
             env.step(actions[t])
