@@ -118,7 +118,7 @@ def load(path: pathlib.Path | str, template: Any, expect: dict[str, Any] | None 
     for i, ref in enumerate(leaves):
         arr = payload["leaves"][str(i)]
         is_key = jnp.issubdtype(ref.dtype, jax.dtypes.prng_key)
-        want = jax.random.key_data(ref) if is_key else ref
+        want = jax.eval_shape(jax.random.key_data, ref) if is_key else ref
         if arr.shape != want.shape or arr.dtype != want.dtype:
             raise CheckpointError(f"checkpoint {path}: array {i} is {arr.dtype}{arr.shape}, this "
                                   f"run expects {want.dtype}{want.shape} (different config?)")

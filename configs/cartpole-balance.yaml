@@ -1,0 +1,4 @@
+# cartpole-balance: overrides of configs/defaults.yaml (keys documented in stmax_mjx/config.py).
+task: cartpole-balance
+train:
+  total_env_steps: 20000000

@@ -1,0 +1,4 @@
+# cheetah-run: overrides of configs/defaults.yaml (keys documented in stmax_mjx/config.py).
+task: cheetah-run
+train:
+  total_env_steps: 100000000

@@ -1,0 +1,4 @@
+# pendulum-swingup: overrides of configs/defaults.yaml (keys documented in stmax_mjx/config.py).
+task: pendulum-swingup
+train:
+  total_env_steps: 60000000

@@ -1,0 +1,4 @@
+# walker-stand: overrides of configs/defaults.yaml (keys documented in stmax_mjx/config.py).
+task: walker-stand
+train:
+  total_env_steps: 100000000

@@ -1,0 +1,4 @@
+# walker-walk: overrides of configs/defaults.yaml (keys documented in stmax_mjx/config.py).
+task: walker-walk
+train:
+  total_env_steps: 100000000

@@ -1,0 +1,103 @@
+"""Configs: every file in configs/ loads and round-trips; bad input is a clear error naming the key."""
+
+from __future__ import annotations
+
+import pathlib
+
+import pytest
+import yaml
+
+import tasks
+from stmax_mjx import config
+from stmax_mjx.config import ConfigError
+
+CONFIGS = sorted(p for p in config.CONFIG_DIR.glob("*.yaml"))
+
+
+def test_one_config_per_task():
+    assert {p.stem for p in CONFIGS} == set(tasks.names()) | {"defaults"}
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.stem)
+@pytest.mark.parametrize("preset", ["none", "cpu", "gpu"])
+def test_config_loads_and_round_trips(path: pathlib.Path, preset: str):
+    task = None if path.stem == "defaults" else path.stem
+    cfg = config.load(task, preset=preset)
+    if task:
+        assert cfg.task == task
+    again = config.from_dict(yaml.safe_load(config.dump(cfg)))
+    assert again == cfg
+    # Every key written in the file is a real config key with the value the file gives.
+    data = config.read_yaml(path)
+    data.pop("presets", None)
+    flat = config.to_dict(cfg)
+
+    def check(node, ref, prefix=""):
+        for k, v in node.items():
+            if isinstance(v, dict):
+                check(v, ref[k], f"{prefix}{k}.")
+            elif preset == "none":
+                assert ref[k] == v, f"{path.name}: {prefix}{k}"
+
+    check(data, flat)
+
+
+def test_cpu_preset_is_smaller():
+    gpu, cpu = config.load("cartpole-balance", preset="gpu"), config.load("cartpole-balance", preset="cpu")
+    assert cpu.env.num_envs < gpu.env.num_envs
+    assert cpu.train.total_env_steps < gpu.train.total_env_steps
+
+
+@pytest.mark.parametrize("overrides,match", [
+    (["ppo.gama=0.9"], r"unknown config key ppo\.gama"),
+    (["nonsense=1"], r"unknown config key nonsense"),
+    (["ppo.num_steps=abc"], r"ppo\.num_steps: expected an integer"),
+    (["ppo.num_steps=2.5"], r"ppo\.num_steps: expected an integer"),
+    (["ppo.normalize_obs=3"], r"ppo\.normalize_obs: expected true/false"),
+    (["network.activation=sigmoid"], r"network\.activation: 'sigmoid' is not one of"),
+    (["ppo.num_minibatches=7"], r"ppo\.num_minibatches: 7 does not divide the batch"),
+    (["ppo.gamma=1.5"], r"ppo\.gamma: must be in \[0, 1\]"),
+    (["env.num_envs=0"], r"env\.num_envs: must be > 0"),
+    (["ppo.learning_rate=-1"], r"ppo\.learning_rate: must be > 0"),
+    (["network.policy_hidden=[]"], r"network\.policy_hidden: must be a non-empty list"),
+    (["task=cartpole-flip"], r"unknown task 'cartpole-flip'; known tasks: acrobot-swingup"),
+    (["ppo=3"], r"ppo: expected a mapping"),
+    (["novalue"], r"expected key=value"),
+])
+def test_bad_values_are_errors_naming_the_key(overrides, match):
+    with pytest.raises(ConfigError, match=match):
+        config.load("cartpole-balance", overrides=overrides, preset="none")
+
+
+def test_set_overrides_and_lists():
+    cfg = config.load("cartpole-swingup", overrides=["ppo.gamma=0.9", "network.policy_hidden=[8,4]",
+                                                     "env.num_envs=128"], preset="gpu")
+    assert cfg.ppo.gamma == 0.9 and cfg.network.policy_hidden == (8, 4) and cfg.env.num_envs == 128
+
+
+def test_bad_files(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        config.load("cartpole-balance", config_file=tmp_path / "nope.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("ppo: [unclosed\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        config.load("cartpole-balance", config_file=bad)
+    bad.write_text("presets:\n  tpu: {}\n")
+    with pytest.raises(ConfigError, match="presets"):
+        config.load("cartpole-balance", config_file=bad)
+
+
+def test_every_field_is_documented():
+    docs = config.field_docs()
+    flat_keys = []
+
+    def walk(d, prefix=""):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(v, f"{prefix}{k}.")
+            else:
+                flat_keys.append(f"{prefix}{k}")
+
+    walk(config.to_dict(config.Config()))
+    missing = [k for k in flat_keys if k not in docs]
+    assert not missing, f"undocumented config keys: {missing}"

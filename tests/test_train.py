@@ -1,0 +1,121 @@
+"""Training runs end to end on CPU: the CLI, run directories, checkpoints and resuming."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from stmax_mjx import checkpoint, cli, config, train
+
+TINY = ["env.num_envs=8", "env.reset_pool=16", "ppo.num_steps=8", "ppo.num_epochs=2",
+        "ppo.num_minibatches=2", "network.policy_hidden=[16]", "network.value_hidden=[16]",
+        "eval.every=2", "eval.num_envs=2", "train.checkpoint_every=2", "train.total_env_steps=384",
+        "train.num_seeds=2"]
+
+
+def _cfg(extra=()):
+    return config.load("cartpole-balance", overrides=[*TINY, *extra], preset="none")
+
+
+def _train_rows(run_dir):
+    return [r for r in train.read_metrics(run_dir) if r["kind"] == "train"]
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "full"
+    train.train(_cfg(), out, progress=False)
+    return out
+
+
+def test_run_directory_contents(full_run):
+    for name in ("config.yaml", "metrics.jsonl", "metrics.csv", "eval.csv", "summary.json"):
+        assert (full_run / name).is_file(), name
+    summary = json.loads((full_run / "summary.json").read_text())
+    assert summary["complete"] and summary["iterations"] == 6 and summary["num_seeds"] == 2
+    evals = [r for r in train.read_metrics(full_run) if r["kind"] == "eval"]
+    assert {r["mode"] for r in evals} == {"mean", "sample"}
+    assert all(len(r["per_seed_mean"]) == 2 and np.isfinite(r["return_mean"]) for r in evals)
+    assert train.load_run_config(full_run) == _cfg()
+    assert [p.name for p in checkpoint.list_checkpoints(full_run / "checkpoints")] == [
+        "ckpt_00000002.msgpack", "ckpt_00000004.msgpack", "ckpt_00000006.msgpack"]
+
+
+def test_resume_reproduces_uninterrupted_run(full_run, tmp_path):
+    out = tmp_path / "resumed"
+    train.train(_cfg(), out, progress=False, stop_after=3)   # killed after iteration 3 ...
+    assert checkpoint.find(out / "checkpoints").name == "ckpt_00000003.msgpack"
+    train.train(_cfg(), out, progress=False, resume=True)     # ... and continued
+    keys = ["loss", "pg_loss", "v_loss", "entropy", "approx_kl", "reward_mean", "grad_norm"]
+    want, got = _train_rows(full_run), _train_rows(out)
+    assert [r["iteration"] for r in got] == [1, 2, 3, 4, 5, 6]
+    for a, b in zip(want, got, strict=True):
+        for k in keys:
+            np.testing.assert_allclose(b[k], a[k], rtol=1e-6, err_msg=f"iteration {a['iteration']} {k}")
+    ev_want = [r["return_mean"] for r in train.read_metrics(full_run) if r["kind"] == "eval"]
+    ev_got = [r["return_mean"] for r in train.read_metrics(out) if r["kind"] == "eval"]
+    np.testing.assert_allclose(ev_got, ev_want, rtol=1e-6)
+
+
+def test_refuses_existing_run_dir_unless_forced(full_run, tmp_path, capsys):
+    before = (full_run / "metrics.jsonl").read_text()
+    rc = cli.main(["train", "cartpole-balance", "--out", str(full_run), "--no-progress"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "already exists" in err and "--force" in err and "Traceback" not in err
+    assert (full_run / "metrics.jsonl").read_text() == before
+
+
+def test_corrupt_and_missing_checkpoints(full_run, tmp_path):
+    template = train.Trainer(_cfg()).template()
+    state, meta = checkpoint.load(checkpoint.find(full_run / "checkpoints"), template,
+                                  expect={"task": "cartpole-balance"})
+    assert meta["iteration"] == 6
+    bad = tmp_path / "ckpt_00000001.msgpack"
+    bad.write_bytes(b"\x93garbage" * 10)
+    with pytest.raises(checkpoint.CheckpointError, match="corrupt"):
+        checkpoint.load(bad, template)
+    truncated = tmp_path / "ckpt_00000002.msgpack"
+    truncated.write_bytes(checkpoint.find(full_run / "checkpoints").read_bytes()[:1000])
+    with pytest.raises(checkpoint.CheckpointError, match="corrupt"):
+        checkpoint.load(truncated, template)
+    with pytest.raises(checkpoint.CheckpointError, match="does not exist"):
+        checkpoint.load(tmp_path / "nope.msgpack", template)
+    with pytest.raises(checkpoint.CheckpointError, match="no checkpoint"):
+        checkpoint.find(tmp_path / "empty")
+    with pytest.raises(checkpoint.CheckpointError, match="task"):
+        checkpoint.load(checkpoint.find(full_run / "checkpoints"), template,
+                        expect={"task": "walker-walk"})
+
+
+def test_interrupted_write_leaves_last_checkpoint_loadable(full_run, tmp_path, monkeypatch):
+    import os
+
+    template = train.Trainer(_cfg()).template()
+    ck = tmp_path / "ck"
+    state, _ = checkpoint.load(checkpoint.find(full_run / "checkpoints"), template)
+    checkpoint.save(ck, 1, state, {"task": "cartpole-balance"})
+
+    def crash(*args, **kwargs):
+        raise KeyboardInterrupt  # killed between writing the temp file and renaming it
+
+    monkeypatch.setattr(os, "replace", crash)
+    with pytest.raises(KeyboardInterrupt):
+        checkpoint.save(ck, 2, state, {"task": "cartpole-balance"})
+    monkeypatch.undo()
+    assert checkpoint.find(ck).name == "ckpt_00000001.msgpack"
+    checkpoint.load(checkpoint.find(ck), template)
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    assert cli.main(["train", "cartpole-flip", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown task" in err and "Traceback" not in err
+    assert cli.main(["train", "cartpole-balance", "--set", "ppo.num_minibatches=7",
+                     "--out", str(tmp_path / "y")]) == 2
+    assert "does not divide" in capsys.readouterr().err
+    assert cli.main(["train", "--resume", str(tmp_path / "missing")]) == 2
+    assert "not a run directory" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
