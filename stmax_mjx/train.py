@@ -68,9 +68,20 @@ class Trainer:
         out = self._evaluate(ts, eval_keys(self.cfg, iteration))
         return {m: np.asarray(out[m]) for m in EVAL_MODES}
 
+    @classmethod
+    def for_config(cls, cfg: config.Config) -> Trainer:
+        """One `Trainer` per config and process: its compiled functions are reused (resuming in
+        the same process, evaluation after training, tests)."""
+        if cfg not in _TRAINERS:
+            _TRAINERS[cfg] = cls(cfg)
+        return _TRAINERS[cfg]
+
     def template(self) -> TrainState:
         """A state of the right structure (for restoring checkpoints), without computing it."""
         return jax.eval_shape(self.init, seed_keys(self.cfg))
+
+
+_TRAINERS: dict[config.Config, Trainer] = {}
 
 
 def eval_record(returns: np.ndarray, mode: str, iteration: int, env_steps: int,
@@ -181,7 +192,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
     else:
         prepare_run_dir(out, force)
         (out / "config.yaml").write_text(config.dump(cfg))
-    trainer = Trainer(cfg)
+    trainer = Trainer.for_config(cfg)
     log = MetricsLog(out)
     ckpt_dir = out / "checkpoints"
     meta = {"task": cfg.task, "num_seeds": cfg.train.num_seeds, "num_envs": cfg.env.num_envs}

@@ -69,7 +69,7 @@ def test_refuses_existing_run_dir_unless_forced(full_run, tmp_path, capsys):
 
 
 def test_corrupt_and_missing_checkpoints(full_run, tmp_path):
-    template = train.Trainer(_cfg()).template()
+    template = train.Trainer.for_config(_cfg()).template()
     state, meta = checkpoint.load(checkpoint.find(full_run / "checkpoints"), template,
                                   expect={"task": "cartpole-balance"})
     assert meta["iteration"] == 6
@@ -93,7 +93,7 @@ def test_corrupt_and_missing_checkpoints(full_run, tmp_path):
 def test_interrupted_write_leaves_last_checkpoint_loadable(full_run, tmp_path, monkeypatch):
     import os
 
-    template = train.Trainer(_cfg()).template()
+    template = train.Trainer.for_config(_cfg()).template()
     ck = tmp_path / "ck"
     state, _ = checkpoint.load(checkpoint.find(full_run / "checkpoints"), template)
     checkpoint.save(ck, 1, state, {"task": "cartpole-balance"})
