@@ -37,7 +37,7 @@ class Run(Task):
     task = "run"
     time_limit = 10.0
     model_edits: ClassVar[tuple[ModelEdit, ...]] = (floor_contacts_only(),)
-    divergence_tolerance = 1e-3
+    divergence_tolerance = 6e-6  # measured 2.5e-6
 
     def setup(self) -> None:
         m = self.mj_model

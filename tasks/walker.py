@@ -22,6 +22,7 @@ class _Walker(Task):
     control_timestep = 0.025
     time_limit = 25.0
     model_edits: ClassVar[tuple[ModelEdit, ...]] = ()
+    divergence_tolerance = 3e-3  # measured 1.35e-3
     move_speed: ClassVar[float]
 
     def setup(self) -> None:
