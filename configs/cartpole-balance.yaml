@@ -2,3 +2,7 @@
 task: cartpole-balance
 train:
   total_env_steps: 20000000
+presets:
+  cpu:
+    train:
+      total_env_steps: 600000

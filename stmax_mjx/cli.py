@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+
+# Headless offscreen rendering (`stmax record`): MuJoCo reads MUJOCO_GL once, when it is first
+# imported, so it is set here, before anything imports mujoco (see docs/evaluation.md).
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def _cmd_tasks(args: argparse.Namespace) -> int:
@@ -58,6 +63,68 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from stmax_mjx import evaluate
+
+    evaluate.check_episodes(args.episodes)
+    policy = evaluate.load_policy(args.run_dir, args.checkpoint, args.seed_index)
+    result = evaluate.evaluate(policy, args.episodes, args.mode, args.seed, args.backend)
+    print(json.dumps(result, indent=2) if args.json else evaluate.format_result(result))
+    return 0
+
+
+def _cmd_record(args: argparse.Namespace) -> int:
+    import pathlib
+
+    from stmax_mjx import evaluate, record
+
+    record.check_settings(args.episodes, args.width, args.height, args.fps, args.max_steps)
+    record.check_out(pathlib.Path(args.out), args.force)
+    policy = evaluate.load_policy(args.run_dir, args.checkpoint, args.seed_index)
+    summary = record.record(policy, args.out, episodes=args.episodes, mode=args.mode,
+                            camera=args.camera, width=args.width, height=args.height, fps=args.fps,
+                            max_steps=args.max_steps, seed=args.seed, force=args.force,
+                            progress=not args.no_progress)
+    if summary.get("note"):
+        print(f"note: {summary['note']}", file=sys.stderr)
+    returns = " ".join(f"{r:.2f}" for r in summary["returns"])
+    print(f"recorded {summary['episodes']} episode(s) of {summary['task']} (checkpoint "
+          f"{summary['iteration']}, mode {summary['mode']}), returns {returns} -> {args.out}")
+    return 0
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    import pathlib
+
+    from stmax_mjx import plot
+
+    if args.recording:
+        if args.run_dirs:
+            raise UsageError("give either RUN_DIRs or --recording DIR, not both")
+        out = plot.plot_recording(args.recording, args.out)
+    else:
+        if not args.run_dirs:
+            raise UsageError("give one or more RUN_DIRs, or --recording DIR")
+        default = (pathlib.Path(args.run_dirs[0]) / "learning_curve.png" if len(args.run_dirs) == 1
+                   else pathlib.Path("learning_curves.png"))
+        out = plot.plot_runs(args.run_dirs, args.out or default, args.x, args.mode)
+    print(f"wrote {out}")
+    return 0
+
+
+def _add_policy_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory written by `stmax train`")
+    p.add_argument("--checkpoint", type=int, metavar="ITER",
+                   help="iteration of the checkpoint (default: the newest)")
+    p.add_argument("--seed-index", type=int, default=0, metavar="I",
+                   help="which of the run's seeds (default 0)")
+    p.add_argument("--mode", choices=["sample", "mean", "argmax"], default="mean",
+                   help="sample: the stochastic policy; mean: the squashed Gaussian mean; argmax: "
+                        "SoftTreeMax's most likely candidate (= mean for depth-0 policies)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes' randomness")
+
+
+
 class UsageError(Exception):
     """Bad command-line usage (reported as a one-line error)."""
 
@@ -82,6 +149,39 @@ def build_parser() -> argparse.ArgumentParser:
                    help="size preset from the config files (auto: gpu if JAX sees one, else cpu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("eval", help="evaluate a trained policy: returns of full episodes")
+    _add_policy_args(p)
+    p.add_argument("--episodes", type=int, default=16, metavar="N", help="episodes (default 16)")
+    p.add_argument("--backend", choices=["mjx", "dm_control"], default="mjx",
+                   help="mjx: all episodes at once on MJX; dm_control: dm-control's own environment "
+                        "(C MuJoCo), one step at a time")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser("record", help="record episodes of a trained policy: MP4s, trajectory.npz")
+    _add_policy_args(p)
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (must be new or empty)")
+    p.add_argument("--episodes", type=int, default=1, metavar="N", help="episodes (default 1)")
+    p.add_argument("--camera", metavar="ID", help="camera id or name (default 0; -1: free camera)")
+    p.add_argument("--width", type=int, default=320, metavar="W", help="frame width (even)")
+    p.add_argument("--height", type=int, default=240, metavar="H", help="frame height (even)")
+    p.add_argument("--fps", type=float, help="video frame rate (default 1/control timestep, at most 60)")
+    p.add_argument("--max-steps", type=int, metavar="S",
+                   help="stop each episode after S steps (default: the full episode)")
+    p.add_argument("--force", action="store_true", help="replace a non-empty --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_record)
+
+    p = sub.add_parser("plot", help="learning curves of runs, or the rewards of a recording")
+    p.add_argument("run_dirs", nargs="*", metavar="RUN_DIR", help="run directories to compare")
+    p.add_argument("--recording", metavar="DIR", help="plot a recording of `stmax record` instead")
+    p.add_argument("--out", metavar="FILE.png", help="image file (default RUN_DIR/learning_curve.png "
+                   "for one run, ./learning_curves.png for several, DIR/rewards.png for a recording)")
+    p.add_argument("--x", choices=["steps", "time"], default="steps", help="x axis: env steps or time")
+    p.add_argument("--mode", choices=["mean", "sample"], default="mean",
+                   help="which of the training-time evaluations to plot")
+    p.set_defaults(func=_cmd_plot)
     return parser
 
 

@@ -31,6 +31,9 @@ class EnvConfig:
     """Parallel training environments per seed (E)."""
     reset_pool: int = 0
     """Initial states drawn once per run to restart ended episodes from (0: max(num_envs, 256))."""
+    stagger: bool = True
+    """Truncate each env's first episode after a random number of steps, spreading the envs over
+    the episode (dm-control episodes have a fixed length, so they would all reset together)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,7 +58,7 @@ class PPOConfig:
     """Rollout length T per iteration (agent steps per env)."""
     num_epochs: int = 16
     """Passes over each rollout batch."""
-    num_minibatches: int = 32
+    num_minibatches: int = 2
     """Minibatches per epoch; must divide num_envs * num_steps."""
     learning_rate: float = 1e-3
     """Adam learning rate (peak, if a schedule is used)."""

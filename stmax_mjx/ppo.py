@@ -154,7 +154,7 @@ class PPO:
         dummy = jnp.zeros((self.task.obs_size,), jnp.float32)
         params = {"actor": self.actor.init(k_actor, dummy),
                   "critic": self.critic.init(k_critic, dummy)}
-        env = self.env.reset(k_env)
+        env = self.env.reset(k_env, stagger=self.cfg.env.stagger)
         stats = RunningStats.create(self.task.obs_size)
         if self.cfg.ppo.normalize_obs:
             stats = stats.update(env.env.obs)

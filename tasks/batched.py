@@ -66,10 +66,19 @@ class BatchedEnv:
         if self.pool_size < 1:
             raise ValueError(f"pool_size must be >= 1, got {self.pool_size}")
 
-    def reset(self, key: jax.Array) -> BatchState:
-        """Fresh initial states for every env and for the reset pool."""
-        k_env, k_pool, k_next = jax.random.split(key, 3)
+    def reset(self, key: jax.Array, stagger: bool = False) -> BatchState:
+        """Fresh initial states for every env and for the reset pool.
+
+        ``stagger``: start each env's step counter at a uniform random value in
+        [0, episode_length), so that the first episodes end (truncated) at different times and the
+        envs are spread over the episode instead of all resetting in the same step (dm-control
+        episodes have a fixed length). Only the first episode of each env is shortened.
+        """
+        k_env, k_pool, k_next, k_step = jax.random.split(key, 4)
         env = jax.vmap(self.task.reset)(jax.random.split(k_env, self.num_envs))
+        if stagger:
+            steps = jax.random.randint(k_step, (self.num_envs,), 0, self.task.episode_length)
+            env = env.replace(step=steps.astype(env.step.dtype))
         pool = jax.vmap(self.task.reset)(jax.random.split(k_pool, self.pool_size))
         return BatchState(env=env, pool=pool, key=k_next)
 

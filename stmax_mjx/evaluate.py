@@ -1,0 +1,336 @@
+"""Evaluating a trained run: the policy of one checkpoint, full episodes on MJX or in dm-control.
+
+    policy = load_policy("runs/cartpole-balance-...", checkpoint=None, seed_index=0)
+    result = evaluate_mjx(policy, episodes=16, mode="mean")        # one jit, vmapped episodes
+    result = evaluate_dm_control(policy, episodes=2, mode="mean")  # dm-control's own env, C MuJoCo
+
+All access to the trained policy goes through `Policy` (`load_policy` builds it): ``act_fn(mode)``
+is a pure, jittable ``(params, obs, key, state) -> (action, extras)`` of the *raw* observation (the
+run's observation normaliser is applied inside) and the task `State` the observation came from.
+A depth-0 (Gaussian PPO) policy ignores ``state`` and returns no extras; a SoftTreeMax policy will
+expand its tree from ``state`` (``needs_state`` is then true: the dm-control backend builds it with
+`Task.state_from_dm_control`) and return per-step extras -- ``candidate_actions`` (K, A),
+``candidate_weights`` (K,), ``chosen_candidate`` () and scalar statistics such as ``entropy`` and
+``physics_steps`` -- which the recorder stores and evaluation averages.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import tasks
+from stmax_mjx import checkpoint as ckpt
+from stmax_mjx import networks
+from stmax_mjx.config import Config
+from stmax_mjx.ppo import PPO
+from stmax_mjx.train import RunError, Trainer, load_run_config
+
+MODES = ("sample", "mean", "argmax")
+BACKENDS = ("mjx", "dm_control")
+_EVAL_SEED_OFFSET = 2_000_003  # evaluation keys differ from training's and from train-time evals
+
+# Compiled functions, shared by every policy of one config: {(cfg, what, mode, ...): jitted fn}.
+_COMPILED: dict[tuple, Callable] = {}
+
+
+class EvalError(RunError):
+    """Evaluation, recording or plotting cannot be done as asked (reported as a one-line error)."""
+
+
+ActFn = Callable[[Any, jax.Array, jax.Array, Any], tuple[jax.Array, dict[str, jax.Array]]]
+
+
+@dataclasses.dataclass
+class Policy:
+    """The policy of one seed of one checkpoint of a run.
+
+    Attributes:
+      cfg: the run's config.
+      task: the task (MJX).
+      params: pytree passed to the functions of `act_fn` (``{"net": ..., "obs_stats": ...}``).
+      run_dir, checkpoint: where it came from.
+      iteration, env_steps: training progress of the checkpoint (``env_steps`` per seed).
+      seed_index: which of the run's vmapped seeds.
+      meta: the checkpoint's metadata.
+    """
+
+    cfg: Config
+    task: tasks.Task
+    params: Any
+    run_dir: pathlib.Path
+    checkpoint: pathlib.Path
+    iteration: int
+    env_steps: int | None
+    seed_index: int
+    meta: dict[str, Any]
+
+    @property
+    def depth(self) -> int:
+        return self.cfg.tree.depth
+
+    @property
+    def needs_state(self) -> bool:
+        """The policy needs the MJX `State` (SoftTreeMax expands a tree from it), not only obs."""
+        return self.depth > 0
+
+    @property
+    def label(self) -> str:
+        return f"{self.task.name} depth={self.depth}"
+
+    @property
+    def control_timestep(self) -> float:
+        return float(self.task.mj_model.opt.timestep) * self.task.n_substeps
+
+    def resolve_mode(self, mode: str) -> tuple[str, str | None]:
+        """(mode actually run, a note to show the user or None)."""
+        if mode not in MODES:
+            raise EvalError(f"--mode {mode!r}: expected one of {', '.join(MODES)}")
+        if mode == "argmax" and self.depth == 0:
+            return "mean", ("mode argmax is SoftTreeMax's (most likely candidate); this is a depth-0 "
+                            "Gaussian policy, whose most likely action is its mean: ran mode mean")
+        return mode, None
+
+    def act_fn(self, mode: str) -> ActFn:
+        """Pure ``(params, obs, key, state) -> (action, extras)``; ``obs`` raw, (..., obs_size)."""
+        mode, _ = self.resolve_mode(mode)
+        if self.depth > 0:  # pragma: no cover - config validation rejects depth > 0 for now
+            raise EvalError("SoftTreeMax policies (tree.depth > 0) cannot be evaluated yet")
+        ppo = _ppo(self.cfg)
+        lo, hi = self.task.action_low, self.task.action_high
+
+        def act(params: Any, obs: jax.Array, key: jax.Array, state: Any = None
+                ) -> tuple[jax.Array, dict[str, jax.Array]]:
+            del state
+            mean, std = ppo.policy(params["net"], ppo._norm(params["obs_stats"], obs))
+            u = mean if mode == "mean" else mean + std * jax.random.normal(key, mean.shape)
+            return networks.squash(u, lo, hi), {}
+
+        return act
+
+    def act(self, obs: jax.Array, key: jax.Array, mode: str = "mean", state: Any = None
+            ) -> tuple[jax.Array, dict[str, jax.Array]]:
+        """Action for raw ``obs`` (not jitted; for one-off use)."""
+        return self.act_fn(mode)(self.params, obs, key, state)
+
+    def describe(self) -> dict[str, Any]:
+        return {"task": self.task.name, "depth": self.depth, "run_dir": str(self.run_dir),
+                "checkpoint": str(self.checkpoint), "iteration": self.iteration,
+                "env_steps": self.env_steps, "seed_index": self.seed_index}
+
+
+def _ppo(cfg: Config) -> PPO:
+    key = (cfg, "ppo")
+    if key not in _COMPILED:
+        _COMPILED[key] = PPO(cfg)
+    return _COMPILED[key]
+
+
+def load_policy(run_dir: pathlib.Path | str, checkpoint: int | None = None,
+                seed_index: int = 0) -> Policy:
+    """The policy of ``seed_index`` in the checkpoint of iteration ``checkpoint`` (default: the newest)."""
+    run_dir = pathlib.Path(run_dir)
+    if not run_dir.exists():
+        raise EvalError(f"run directory {run_dir} does not exist")
+    if not run_dir.is_dir():
+        raise EvalError(f"{run_dir} is not a directory")
+    cfg = load_run_config(run_dir)
+    path = ckpt.find(run_dir / "checkpoints", checkpoint)
+    meta = ckpt.read_meta(path)
+    if meta.get("task") != cfg.task:
+        raise ckpt.CheckpointError(
+            f"checkpoint {path} is of task {meta.get('task')!r} but the run's config.yaml is of task "
+            f"{cfg.task!r}")
+    n = cfg.train.num_seeds
+    if not 0 <= seed_index < n:
+        raise EvalError(f"--seed-index {seed_index}: the run has {n} seed(s) (0..{n - 1})")
+    key = (cfg, "template")
+    if key not in _COMPILED:
+        _COMPILED[key] = Trainer(cfg).template()
+    ts, meta = ckpt.load(path, _COMPILED[key], expect={"task": cfg.task, "num_seeds": n})
+    one = jax.tree.map(lambda x: x[seed_index], {"net": ts.params, "obs_stats": ts.obs_stats})
+    return Policy(cfg=cfg, task=tasks.load(cfg.task), params=one, run_dir=run_dir, checkpoint=path,
+                  iteration=int(meta["iteration"]), env_steps=meta.get("env_steps"),
+                  seed_index=seed_index, meta=meta)
+
+
+def check_episodes(episodes: int) -> None:
+    if episodes < 1:
+        raise EvalError(f"--episodes {episodes}: must be >= 1")
+
+
+def episode_keys(seed: int, episodes: int) -> jax.Array:
+    return jax.random.split(jax.random.key(seed + _EVAL_SEED_OFFSET), episodes)
+
+
+# -- MJX rollouts ------------------------------------------------------------------------------------
+
+
+def rollout_fn(policy: Policy, mode: str, num_steps: int, collect: bool) -> Callable:
+    """Jitted ``(params, keys (N,)) -> dict`` of N episodes of ``num_steps`` steps from fresh resets.
+
+    The dict holds ``returns`` (N,) (rewards of steps inside the episode), ``lengths`` (N,) (steps
+    inside the episode: all of them unless it terminated earlier) and, with ``collect``, per-step
+    arrays (N, T, ...) -- ``observations`` (the raw observation each action was chosen at),
+    ``actions``, ``rewards`` (0 after the episode ended), the physics after each step (``qpos``,
+    ``qvel``, ``act``, ``mocap_pos``, ``mocap_quat``), the initial ones (``*_0``, (N, ...)), the
+    task's ``aux`` of each episode, and the policy's extras. Compiled once per (config, mode, T).
+    """
+    mode, _ = policy.resolve_mode(mode)
+    key = (policy.cfg, "rollout", mode, num_steps, collect)
+    if key in _COMPILED:
+        return _COMPILED[key]
+    task, act = policy.task, policy.act_fn(mode)
+
+    def physics(state: tasks.State) -> dict[str, jax.Array]:
+        d = state.data
+        return {"qpos": d.qpos, "qvel": d.qvel, "act": d.act, "mocap_pos": d.mocap_pos,
+                "mocap_quat": d.mocap_quat}
+
+    def episode(params: Any, key: jax.Array) -> dict[str, Any]:
+        k_reset, k_act = jax.random.split(key)
+        state0 = task.reset(k_reset)
+
+        def body(carry, k):
+            state, ret, alive = carry
+            action, extras = act(params, state.obs, k, state)
+            nxt = task.step(state, action)
+            reward = jnp.where(alive, nxt.reward, 0.0)
+            out = {"alive": alive}
+            if collect:
+                out.update(observations=state.obs, actions=action, rewards=reward, extras=extras,
+                           **physics(nxt))
+            else:
+                out["extras"] = {k: v for k, v in extras.items() if jnp.ndim(v) == 0}
+            return (nxt, ret + reward, alive & ~nxt.done), out
+
+        carry0 = (state0, jnp.zeros((), jnp.float32), jnp.ones((), bool))
+        (_, ret, _), ys = jax.lax.scan(body, carry0, jax.random.split(k_act, num_steps))
+        out = {"returns": ret, "lengths": jnp.sum(ys.pop("alive")), **ys}
+        if collect:
+            out.update({f"{k}_0": v for k, v in physics(state0).items()}, aux=state0.aux)
+        else:
+            alive = jnp.arange(num_steps) < out["lengths"]
+            out["extras"] = {k: jnp.sum(jnp.where(alive, v, 0.0)) / jnp.maximum(out["lengths"], 1)
+                             for k, v in out["extras"].items()}
+        return out
+
+    fn = jax.jit(jax.vmap(episode, in_axes=(None, 0)))
+    _COMPILED[key] = fn
+    return fn
+
+
+def _stats(returns: np.ndarray) -> dict[str, Any]:
+    return {"return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
+            "return_min": float(np.min(returns)), "return_max": float(np.max(returns)),
+            "returns": [float(r) for r in returns]}
+
+
+def evaluate_mjx(policy: Policy, episodes: int = 16, mode: str = "mean", seed: int = 0
+                 ) -> dict[str, Any]:
+    """Full-length episodes on MJX, all at once (one jit, vmapped over episodes)."""
+    check_episodes(episodes)
+    ran, note = policy.resolve_mode(mode)
+    fn = rollout_fn(policy, ran, policy.task.episode_length, collect=False)
+    t0 = time.perf_counter()
+    out = jax.device_get(fn(policy.params, episode_keys(seed, episodes)))
+    wall = time.perf_counter() - t0
+    result = {"backend": "mjx", **policy.describe(), "mode": ran, "mode_requested": mode,
+              "note": note, "seed": seed, "episodes": episodes,
+              "episode_length": policy.task.episode_length, **_stats(out["returns"]),
+              "lengths": [int(x) for x in out["lengths"]], "wall_time_s": wall}
+    if out["extras"]:
+        result["policy_stats"] = {k: float(np.mean(v)) for k, v in out["extras"].items()}
+    return result
+
+
+# -- dm-control ----------------------------------------------------------------------------------------
+
+
+def dm_control_act_fn(policy: Policy, mode: str) -> Callable:
+    """Jitted ``(params, obs, key, step, state) -> (action, extras)`` for one observation."""
+    mode, _ = policy.resolve_mode(mode)
+    key = (policy.cfg, "dm_control_act", mode)
+    if key not in _COMPILED:
+        act = policy.act_fn(mode)
+
+        def fn(params, obs, k, step, state):
+            return act(params, obs, jax.random.fold_in(k, step), state)
+
+        _COMPILED[key] = jax.jit(fn)
+    return _COMPILED[key]
+
+
+def evaluate_dm_control(policy: Policy, episodes: int = 2, mode: str = "mean", seed: int = 0
+                        ) -> dict[str, Any]:
+    """Episodes in dm-control's own environment (C MuJoCo), one Python step at a time.
+
+    Observations come from dm-control's TimeStep, flattened in key order
+    (``dm_control.rl.control.flatten_observation``) and normalised with the run's statistics; the
+    action comes from the jitted policy. ``seed`` seeds dm-control's task randomness.
+    """
+    from dm_control.rl import control
+
+    check_episodes(episodes)
+    ran, note = policy.resolve_mode(mode)
+    act = dm_control_act_fn(policy, ran)
+    env = policy.task.dm_control_env(seed)
+    keys = episode_keys(seed, episodes)
+    returns, lengths = [], []
+    t0 = time.perf_counter()
+    for ep in range(episodes):
+        ts = env.reset()
+        ret, t = 0.0, 0
+        while not ts.last():
+            obs = np.asarray(control.flatten_observation(ts.observation)["observations"], np.float32)
+            if obs.shape != (policy.task.obs_size,):
+                raise EvalError(f"dm-control's {policy.task.name} observation has {obs.size} entries; "
+                                f"the MJX task's has {policy.task.obs_size}")
+            state = policy.task.state_from_dm_control(env.physics, t) if policy.needs_state else None
+            action, _ = act(policy.params, obs, keys[ep], t, state)
+            ts = env.step(np.asarray(action, np.float64))
+            ret += float(ts.reward or 0.0)
+            t += 1
+        returns.append(ret)
+        lengths.append(t)
+    wall = time.perf_counter() - t0
+    return {"backend": "dm_control", **policy.describe(), "mode": ran, "mode_requested": mode,
+            "note": note, "seed": seed, "episodes": episodes,
+            "episode_length": policy.task.episode_length, **_stats(np.asarray(returns)),
+            "lengths": lengths, "wall_time_s": wall}
+
+
+def evaluate(policy: Policy, episodes: int = 16, mode: str = "mean", seed: int = 0,
+             backend: str = "mjx") -> dict[str, Any]:
+    if backend == "mjx":
+        return evaluate_mjx(policy, episodes, mode, seed)
+    if backend == "dm_control":
+        return evaluate_dm_control(policy, episodes, mode, seed)
+    raise EvalError(f"--backend {backend!r}: expected one of {', '.join(BACKENDS)}")
+
+
+def format_result(r: dict[str, Any]) -> str:
+    """Human-readable lines of an `evaluate` result."""
+    lines = [f"{r['task']} depth={r['depth']} checkpoint {r['iteration']} "
+             f"({r['env_steps']} env steps) seed {r['seed_index']}, backend {r['backend']}, "
+             f"mode {r['mode']}, {r['episodes']} episode(s) of up to {r['episode_length']} steps"]
+    if r.get("note"):
+        lines.append(f"note: {r['note']}")
+    lines.append(f"return {r['return_mean']:.2f} +- {r['return_std']:.2f} "
+                 f"(min {r['return_min']:.2f}, max {r['return_max']:.2f})")
+    lines.append("episodes: " + " ".join(f"{x:.2f}" for x in r["returns"]))
+    for k, v in (r.get("policy_stats") or {}).items():
+        lines.append(f"{k}: {v:.4g}")
+    lines.append(f"({r['wall_time_s']:.1f} s)")
+    return "\n".join(lines)
+
+
+__all__ = ["BACKENDS", "MODES", "EvalError", "Policy", "evaluate", "evaluate_dm_control",
+           "evaluate_mjx", "format_result", "load_policy", "rollout_fn"]
