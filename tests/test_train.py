@@ -119,3 +119,19 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert cli.main(["train", "--resume", str(tmp_path / "missing")]) == 2
     assert "not a run directory" in capsys.readouterr().err
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+SMOKE_THRESHOLD = 600.0  # deterministic evaluation return; an untrained policy scores ~250-450
+
+
+def test_cli_train_cartpole_balance_learns(tmp_path, capsys):
+    """`stmax train cartpole-balance` with the CPU preset, shortened: the evaluation return rises
+    above SMOKE_THRESHOLD (with seed 0 the CPU preset reaches ~1000 after ~120k env steps)."""
+    out = tmp_path / "smoke"
+    rc = cli.main(["train", "cartpole-balance", "--preset", "cpu", "--out", str(out), "--no-progress",
+                   "--set", "train.total_env_steps=160000", "eval.every=20", "eval.num_envs=8"])
+    assert rc == 0, capsys.readouterr().err
+    evals = [r for r in train.read_metrics(out) if r["kind"] == "eval" and r["mode"] == "mean"]
+    first, last = evals[0]["return_mean"], evals[-1]["return_mean"]
+    assert last > SMOKE_THRESHOLD, f"eval returns {[round(r['return_mean']) for r in evals]}"
+    assert last > first
