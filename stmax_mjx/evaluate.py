@@ -127,10 +127,7 @@ class Policy:
 
 
 def _ppo(cfg: Config) -> PPO:
-    key = (cfg, "ppo")
-    if key not in _COMPILED:
-        _COMPILED[key] = PPO(cfg)
-    return _COMPILED[key]
+    return Trainer.for_config(cfg).ppo
 
 
 def load_policy(run_dir: pathlib.Path | str, checkpoint: int | None = None,
@@ -153,7 +150,7 @@ def load_policy(run_dir: pathlib.Path | str, checkpoint: int | None = None,
         raise EvalError(f"--seed-index {seed_index}: the run has {n} seed(s) (0..{n - 1})")
     key = (cfg, "template")
     if key not in _COMPILED:
-        _COMPILED[key] = Trainer(cfg).template()
+        _COMPILED[key] = Trainer.for_config(cfg).template()
     ts, meta = ckpt.load(path, _COMPILED[key], expect={"task": cfg.task, "num_seeds": n})
     one = jax.tree.map(lambda x: x[seed_index], {"net": ts.params, "obs_stats": ts.obs_stats})
     return Policy(cfg=cfg, task=tasks.load(cfg.task), params=one, run_dir=run_dir, checkpoint=path,

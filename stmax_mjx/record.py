@@ -212,13 +212,11 @@ def record(policy: Policy, out: pathlib.Path | str, *, episodes: int = 1, mode: 
     task = policy.task
     steps = min(max_steps or task.episode_length, task.episode_length)
     fps = fps or default_fps(policy.control_timestep)
-    frames = Frames(policy, width, height, camera)  # validates the camera, checks the GL backend
+    _camera_id(task.mj_model, camera)  # a bad camera fails before anything is written
+    tmp, created = prepare_out(out, force)
+    frames = None
     try:
-        tmp, created = prepare_out(out, force)
-    except BaseException:
-        frames.close()
-        raise
-    try:
+        frames = Frames(policy, width, height, camera)  # checks the GL backend
         t0 = time.perf_counter()
         fn = rollout_fn(policy, ran, steps, collect=True)
         roll = jax.device_get(fn(policy.params, episode_keys(seed, episodes)))
@@ -278,5 +276,6 @@ def record(policy: Policy, out: pathlib.Path | str, *, episodes: int = 1, mode: 
             raise EvalError(f"cannot write the recording to {out}: {e.strerror or e}") from None
         raise
     finally:
-        frames.close()
+        if frames is not None:
+            frames.close()
     return summary
