@@ -56,9 +56,9 @@ def bench_task(name: str, batch: int, steps: int, repeats: int) -> list[dict]:
     task = tasks.load(name)
     optional = [e for e in task.edits if not e.required]
     if not optional:
-        required = ", ".join(e.name for e in task.edits) or "none"
-        return [{"task": name, "edit": None, "batch_size": batch,
-                 "note": f"no optional edits (required: {required})"}]
+        required = ", ".join(e.name for e in task.edits)
+        note = f"no optional edits (required: {required})" if required else "no model edits"
+        return [{"task": name, "edit": None, "batch_size": batch, "note": note}]
     cls = tasks.task_class(name)
     key = jax.random.key(1)
     with_all = (task_rollout(task, steps), (initial_states(task, batch), key))
