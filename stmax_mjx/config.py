@@ -109,7 +109,40 @@ class TrainConfig:
 @dataclasses.dataclass(frozen=True)
 class TreeConfig:
     depth: int = 0
-    """SoftTreeMax depth d; 0 is plain Gaussian PPO."""
+    """SoftTreeMax depth d; 0 is plain Gaussian PPO (every other tree key is then unused)."""
+    branching: tuple[int, ...] = (8,)
+    """Widths [K, b_2, ..., b_d]: K root candidates, each level-l node copied b_l times. A list
+    shorter than depth is padded with its last entry."""
+    variant: Literal["C", "E"] = "C"
+    """C-SoftTreeMax (logit = scaled mean leaf return) or E- (log mean exp)."""
+    behaviour: Literal["proposal", "gaussian", "uniform"] = "proposal"
+    """Actions below the root: samples of the proposal, parent action + Gaussian noise, or uniform."""
+    leaf: Literal["learned", "value", "value_pg"] = "value"
+    """Leaf score W: its own learned head, the critic (no policy gradient), or the critic with it."""
+    max_width: int = 0
+    """Prune levels wider than this many nodes (0: no pruning)."""
+    gaussian_sigma: float = 0.3
+    """Noise of the gaussian behaviour, as a fraction of the action box half-width."""
+    mean_candidate: bool = False
+    """Root candidate 1 is the proposal mean instead of a sample."""
+    beta_init: float = 1.0
+    """Initial inverse temperature beta (learned as log beta)."""
+    learn_beta: bool = True
+    """Train log beta through the policy loss (else it stays at beta_init)."""
+    candidate_ent_coef: float = 0.0
+    """Entropy bonus coefficient of the distribution over candidates."""
+    leaf_hidden: tuple[int, ...] = (256, 256)
+    """Hidden sizes of the learned leaf head (leaf: learned)."""
+    memory_budget_gb: float = 16.0
+    """Refuse configs whose stored tree context (E x T x leaves x obs floats per seed, all
+    seeds) exceeds this many GiB."""
+
+    def shape_branching(self) -> tuple[int, ...]:
+        """``branching`` padded/cut to ``depth`` entries."""
+        b = tuple(self.branching)
+        if len(b) < self.depth:
+            b = b + (b[-1],) * (self.depth - len(b))
+        return b[: self.depth]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -359,8 +392,52 @@ def validate(cfg: Config) -> None:
         sizes = getattr(cfg.network, key.split(".")[1])
         if not sizes or any(s < 1 for s in sizes):
             raise ConfigError(f"{key}: must be a non-empty list of positive sizes, got {list(sizes)}")
-    if cfg.tree.depth > 0:
-        raise ConfigError("tree.depth: SoftTreeMax (depth > 0) is not available yet; use 0")
+    t = cfg.tree
+    if t.depth > 0:
+        if not t.branching or any(b < 1 for b in t.branching):
+            raise ConfigError(f"tree.branching: must be a non-empty list of widths >= 1, "
+                              f"got {list(t.branching)}")
+        if len(t.branching) > t.depth:
+            raise ConfigError(f"tree.branching: {len(t.branching)} widths for depth {t.depth}")
+        if t.branching[0] < 2:
+            raise ConfigError(f"tree.branching: needs K >= 2 root candidates, got {t.branching[0]}")
+        if t.max_width and t.max_width < t.branching[0]:
+            raise ConfigError(f"tree.max_width: {t.max_width} is below the {t.branching[0]} "
+                              "root candidates")
+        if not t.beta_init > 0:
+            raise ConfigError(f"tree.beta_init: must be > 0, got {t.beta_init}")
+        if not t.gaussian_sigma > 0:
+            raise ConfigError(f"tree.gaussian_sigma: must be > 0, got {t.gaussian_sigma}")
+        if t.candidate_ent_coef < 0 or t.max_width < 0:
+            raise ConfigError("tree.candidate_ent_coef and tree.max_width must be >= 0")
+        check_tree_memory(cfg)
+
+
+def tree_memory_bytes(cfg: Config) -> int:
+    """Bytes of one iteration's stored tree context, all seeds: E x T x (leaves x (obs + 3) +
+    candidates x (2 A + 1)) float32 values."""
+    import tasks
+    from stmax_mjx.tree import TreeShape
+
+    task = tasks.load(cfg.task)
+    obs, act = task.obs_size, task.action_size
+    shape = TreeShape(cfg.tree.shape_branching(), max_width=cfg.tree.max_width)
+    per_decision = shape.num_leaves * (obs + 3) + shape.num_candidates * (2 * act + 1)
+    return 4 * per_decision * cfg.batch_size * cfg.train.num_seeds
+
+
+def check_tree_memory(cfg: Config) -> None:
+    need = tree_memory_bytes(cfg)
+    budget = cfg.tree.memory_budget_gb * 2**30
+    if need > budget:
+        from stmax_mjx.tree import TreeShape
+
+        leaves = TreeShape(cfg.tree.shape_branching(), max_width=cfg.tree.max_width).num_leaves
+        raise ConfigError(
+            f"tree.memory_budget_gb: the stored tree context needs {need / 2**30:.1f} GiB "
+            f"(E={cfg.env.num_envs} x T={cfg.ppo.num_steps} x {leaves} leaves x obs, "
+            f"{cfg.train.num_seeds} seed(s)) > budget {cfg.tree.memory_budget_gb} GiB; lower "
+            "env.num_envs, ppo.num_steps, tree.branching or tree.max_width, or raise the budget")
 
 
 def dump(cfg: Config) -> str:

@@ -19,9 +19,10 @@ import optax
 from flax import struct
 
 import tasks
-from stmax_mjx import networks
+from stmax_mjx import networks, softtreemax
 from stmax_mjx.config import Config
 from stmax_mjx.normalize import RunningStats
+from stmax_mjx.tree import Tree, TreeShape, expand
 from tasks.batched import BatchedEnv, BatchState
 
 
@@ -55,8 +56,12 @@ class Transition:
     Attributes:
       obs: (T, E, D) normalised observation the action was chosen at.
       raw_obs: (T, E, D) the same, unnormalised (to update the normaliser).
-      u: (T, E, A) pre-squash action.
-      log_prob: (T, E) log-probability of the executed action under the acting policy.
+      u: (T, E, A) pre-squash action (depth 0; None for SoftTreeMax).
+      tree: SoftTreeMax tree context (depth > 0, else None): `Tree` with leaves (T, E, ...), its
+        ``leaf_obs`` normalised as at acting time.
+      choice: (T, E) int32 executed candidate k* (depth > 0, else None).
+      log_prob: (T, E) log-probability of the executed action (depth 0) or of k* (depth > 0) under
+        the acting policy.
       value: (T, E) critic at ``obs``.
       next_value: (T, E) critic at the observation the step reached (the final one if it ended).
       reward: (T, E) scaled reward.
@@ -66,7 +71,9 @@ class Transition:
 
     obs: jax.Array
     raw_obs: jax.Array
-    u: jax.Array
+    u: jax.Array | None
+    tree: Tree | None
+    choice: jax.Array | None
     log_prob: jax.Array
     value: jax.Array
     next_value: jax.Array
@@ -117,6 +124,12 @@ class PPO:
         self.actor = networks.Actor(net.policy_hidden, self.task.action_size, net.activation,
                                     net.init_log_std, net.min_std, net.state_dependent_std)
         self.critic = networks.Critic(net.value_hidden, net.activation)
+        t = cfg.tree
+        self.depth = t.depth
+        self.shape = (TreeShape(t.shape_branching(), t.behaviour, t.max_width, t.gaussian_sigma,
+                                t.mean_candidate) if t.depth else None)
+        self.leaf_net = (networks.Critic(t.leaf_hidden, net.activation)
+                         if t.depth and t.leaf == "learned" else None)
         p = cfg.ppo
         steps = cfg.num_iterations * p.num_epochs * p.num_minibatches
         lr = (optax.linear_schedule(p.learning_rate, 0.0, steps)
@@ -147,6 +160,62 @@ class PPO:
     def value(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
         return self.critic.apply(params["critic"], obs)
 
+    # -- SoftTreeMax policy (depth > 0) ---------------------------------------------------------
+
+    def _propose(self, params: dict[str, Any], stats: RunningStats, obs_raw: jax.Array,
+                 key: jax.Array, mean: bool = False) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """Proposal samples at raw observations (N, D): (u, action, log_prob)."""
+        action, u, logp = self.act(params, self._norm(stats, obs_raw), key, "mean" if mean else "sample")
+        return u, action, logp
+
+    def leaf_score(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
+        """``W_theta`` at normalised observations: the learned head, or the critic (``value``:
+        without policy gradient, ``value_pg``: with it)."""
+        if self.leaf_net is not None:
+            return self.leaf_net.apply(params["leaf"], obs)
+        v = self.value(params, obs)
+        return jax.lax.stop_gradient(v) if self.cfg.tree.leaf == "value" else v
+
+    def beta(self, params: dict[str, Any]) -> jax.Array:
+        log_beta = params["log_beta"]
+        return jnp.exp(log_beta if self.cfg.tree.learn_beta else jax.lax.stop_gradient(log_beta))
+
+    def expand_trees(self, params: dict[str, Any], stats: RunningStats, states: tasks.State,
+                     key: jax.Array) -> Tree:
+        """Trees at a batch of root states (E,); leaves (E, ...), raw leaf observations."""
+        step = jax.vmap(self.task.step)
+
+        def propose(obs, k, mean=False):
+            return self._propose(params, stats, obs, k, mean)
+
+        def score(obs):
+            return self.leaf_score(params, self._norm(stats, obs))
+
+        def one(state, k):
+            return expand(self.shape, step, state, k, propose, score, self.cfg.ppo.gamma,
+                          self.task.action_low, self.task.action_high, self.cfg.ppo.reward_scaling)
+
+        keys = jax.random.split(key, states.obs.shape[0])
+        return jax.vmap(one)(states, keys)
+
+    def tree_logits(self, params: dict[str, Any], tree: Tree) -> jax.Array:
+        """SoftTreeMax logits (..., K) of trees whose ``leaf_obs`` are normalised."""
+        w = self.leaf_score(params, tree.leaf_obs)
+        g = softtreemax.leaf_returns(tree.partial_return, tree.alive, w, self.cfg.ppo.gamma, self.depth)
+        return softtreemax.logits(g, tree.leaf_candidate, tree.valid, self.shape.num_candidates,
+                                  self.beta(params), self.cfg.ppo.gamma, self.depth, self.cfg.tree.variant)
+
+    def act_tree(self, params: dict[str, Any], stats: RunningStats, states: tasks.State,
+                 key: jax.Array, mode: str = "sample"):
+        """SoftTreeMax action at root states (E,): (action (E, A), tree with normalised leaf
+        observations, choice k* (E,), log pi(k*|s) (E,), logits (E, K))."""
+        k_tree, k_choice = jax.random.split(key)
+        tree = self.expand_trees(params, stats, states, k_tree)
+        tree = tree.replace(leaf_obs=self._norm(stats, tree.leaf_obs))
+        logits = self.tree_logits(params, tree)
+        choice, action = softtreemax.choose(logits, tree.candidates, k_choice, mode)
+        return action, tree, choice, softtreemax.log_prob(logits, choice), logits
+
     # -- state --------------------------------------------------------------------------------
 
     def init(self, key: jax.Array) -> TrainState:
@@ -154,6 +223,10 @@ class PPO:
         dummy = jnp.zeros((self.task.obs_size,), jnp.float32)
         params = {"actor": self.actor.init(k_actor, dummy),
                   "critic": self.critic.init(k_critic, dummy)}
+        if self.depth:
+            params["log_beta"] = jnp.log(jnp.asarray(self.cfg.tree.beta_init, jnp.float32))
+            if self.leaf_net is not None:
+                params["leaf"] = self.leaf_net.init(jax.random.fold_in(k_critic, 1), dummy)
         env = self.env.reset(k_env, stagger=self.cfg.env.stagger)
         stats = RunningStats.create(self.task.obs_size)
         if self.cfg.ppo.normalize_obs:
@@ -178,7 +251,12 @@ class PPO:
             env, ep_ret, ret_sum, ret_cnt, nonfinite = carry
             obs_raw = env.env.obs
             obs = self._norm(ts.obs_stats, obs_raw)
-            action, u, logp = self.act(ts.params, obs, k)
+            if self.depth:
+                action, tree, choice, logp, _ = self.act_tree(ts.params, ts.obs_stats, env.env, k)
+                u = None
+            else:
+                action, u, logp = self.act(ts.params, obs, k)
+                tree = choice = None
             value = self.value(ts.params, obs)
             env, info = self.env.step(env, action)
             next_value = self.value(ts.params, self._norm(ts.obs_stats, info.obs))
@@ -187,7 +265,7 @@ class PPO:
             ret_sum = ret_sum + jnp.sum(jnp.where(done, ep_ret, 0.0))
             ret_cnt = ret_cnt + jnp.sum(done)
             ep_ret = jnp.where(done, 0.0, ep_ret)
-            tr = Transition(obs, obs_raw, u, logp, value, next_value,
+            tr = Transition(obs, obs_raw, u, tree, choice, logp, value, next_value,
                             info.reward * self.cfg.ppo.reward_scaling, info.terminated, done)
             return (env, ep_ret, ret_sum, ret_cnt, nonfinite + info.nonfinite_count), tr
 
@@ -208,7 +286,17 @@ class PPO:
         p = self.cfg.ppo
         mean, std = self.policy(params, mb["obs"])
         lo, hi = self.task.action_low, self.task.action_high
-        logp = networks.log_prob(mb["u"], mean, std, lo, hi)
+        extra = {}
+        if self.depth:
+            tree = mb["tree"]
+            proposal = networks.log_prob(tree.u, mean[:, None], std[:, None], lo, hi)  # (B, K)
+            corrected = softtreemax.corrected_logits(self.tree_logits(params, tree), proposal,
+                                                     tree.log_prob)
+            logp = softtreemax.log_prob(corrected, mb["choice"])
+            cand_entropy = jnp.mean(softtreemax.entropy(corrected))
+            extra = {"candidate_entropy": cand_entropy, "beta": self.beta(params)}
+        else:
+            logp = networks.log_prob(mb["u"], mean, std, lo, hi)
         log_ratio = logp - mb["log_prob"]
         ratio = jnp.exp(log_ratio)
         adv = mb["advantage"]
@@ -219,7 +307,10 @@ class PPO:
         v_loss = 0.5 * jnp.mean((self.value(params, mb["obs"]) - mb["target"]) ** 2)
         entropy = jnp.mean(networks.gaussian_entropy(std))
         total = pg_loss + p.vf_coef * v_loss - p.ent_coef * entropy
+        if self.depth:
+            total = total - self.cfg.tree.candidate_ent_coef * extra["candidate_entropy"]
         return total, {
+            **extra,
             "loss": total,
             "pg_loss": pg_loss,
             "v_loss": v_loss,
@@ -233,8 +324,11 @@ class PPO:
         p = self.cfg.ppo
         adv, target = gae(batch.reward, batch.value, batch.next_value, batch.terminated,
                           batch.done, p.gamma, p.gae_lambda)
-        flat = {"obs": batch.obs, "u": batch.u, "log_prob": batch.log_prob, "advantage": adv,
-                "target": target}
+        flat = {"obs": batch.obs, "log_prob": batch.log_prob, "advantage": adv, "target": target}
+        if self.depth:
+            flat["tree"], flat["choice"] = batch.tree, batch.choice
+        else:
+            flat["u"] = batch.u
         flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), flat)
         grad_fn = jax.grad(self.loss, has_aux=True)
 
@@ -280,10 +374,19 @@ class PPO:
         def body(carry, k):
             state, ret, alive = carry
             obs = self._norm(ts.obs_stats, state.obs)
-            mean, std = self.policy(ts.params, obs)
-            u = jnp.where(deterministic[:, None], mean,
-                          mean + std * jax.random.normal(k, mean.shape))
-            action = networks.squash(u, self.task.action_low, self.task.action_high)
+            if self.depth:  # one tree per env; "mean" envs act with the weighted mean
+                k1, k2 = jax.random.split(k)
+                tree = self.expand_trees(ts.params, ts.obs_stats, state, k1)
+                logits = self.tree_logits(ts.params, tree.replace(
+                    leaf_obs=self._norm(ts.obs_stats, tree.leaf_obs)))
+                _, det = softtreemax.choose(logits, tree.candidates, k2, "mean")
+                _, sto = softtreemax.choose(logits, tree.candidates, k2, "sample")
+                action = jnp.where(deterministic[:, None], det, sto)
+            else:
+                mean, std = self.policy(ts.params, obs)
+                u = jnp.where(deterministic[:, None], mean,
+                              mean + std * jax.random.normal(k, mean.shape))
+                action = networks.squash(u, self.task.action_low, self.task.action_high)
             state = jax.vmap(self.task.step)(state, action)
             ret = ret + jnp.where(alive, state.reward, 0.0)
             return (state, ret, alive & ~state.done), None

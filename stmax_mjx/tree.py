@@ -1,0 +1,195 @@
+"""Sampled look-ahead trees through the task's physics (DESIGN.md §1).
+
+For a root state ``s`` the tree has ``K = branching[0]`` root candidates ``a_1..a_K`` drawn from the
+proposal, then levels ``2..d`` where every frontier node is copied ``branching[l-1]`` times and each copy
+takes an action of the behaviour policy (``proposal``: a sample of the proposal at that node;
+``gaussian``: the parent edge's action plus fixed-sigma noise, clipped to the box; ``uniform``: uniform in
+the box). One edge is one agent step of the task (``task.step``, substeps included). Each level is one
+batched call of ``task.step`` over the whole frontier (and, under ``vmap``, over all envs). Depth and
+widths are static; no Python loop runs over envs, nodes or samples.
+
+A leaf's partial return is ``R = sum_{t<d} gamma^t r_t`` along its path; ``alive`` says whether the path
+reached depth d without an episode end (then the leaf bootstraps: ``G = R + gamma^d W(s_d)``); a node
+whose physics became non-finite is invalid. With ``max_width`` a level that would exceed it keeps
+``max_width`` nodes sampled without replacement (Gumbel top-k) from ``softmax(R + gamma^l W(node))``,
+each survivor keeping its root candidate.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from tasks.base import State
+
+BEHAVIOURS = ("proposal", "gaussian", "uniform")
+
+
+@dataclasses.dataclass(frozen=True)
+class TreeShape:
+    """Static shape of the tree.
+
+    Attributes:
+      branching: ``(K, b_2, ..., b_d)``; its length is the depth d.
+      behaviour: ``proposal`` | ``gaussian`` | ``uniform`` (actions inside the tree).
+      max_width: prune levels wider than this (0: never).
+      gaussian_sigma: noise of the ``gaussian`` behaviour, as a fraction of the action box half-width.
+      mean_candidate: root candidate 1 is the proposal mean instead of a sample.
+    """
+
+    branching: tuple[int, ...]
+    behaviour: str = "proposal"
+    max_width: int = 0
+    gaussian_sigma: float = 0.3
+    mean_candidate: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.branching or any(b < 1 for b in self.branching):
+            raise ValueError(f"branching must be positive widths, got {self.branching}")
+        if self.behaviour not in BEHAVIOURS:
+            raise ValueError(f"behaviour must be one of {BEHAVIOURS}, got {self.behaviour!r}")
+        if self.max_width and self.max_width < self.branching[0]:
+            raise ValueError(f"max_width {self.max_width} is below the root width {self.branching[0]}")
+
+    @property
+    def depth(self) -> int:
+        return len(self.branching)
+
+    @property
+    def num_candidates(self) -> int:
+        return self.branching[0]
+
+    def widths(self) -> tuple[int, ...]:
+        """Nodes at each level 1..d after pruning."""
+        out, n = [], 1
+        for b in self.branching:
+            n *= b
+            if self.max_width:
+                n = min(n, self.max_width)
+            out.append(n)
+            n = out[-1]
+        return tuple(out)
+
+    @property
+    def num_leaves(self) -> int:
+        return self.widths()[-1]
+
+    @property
+    def edges(self) -> int:
+        """Task steps (tree edges) of one expansion: ``sum_l width_l`` (pruned levels are expanded
+        from the kept nodes, so a level costs ``min(prev * b_l, ...)`` before pruning)."""
+        total, n = 0, 1
+        for b in self.branching:
+            total += n * b
+            n = min(n * b, self.max_width) if self.max_width else n * b
+        return total
+
+
+@struct.dataclass
+class Tree:
+    """One expansion at one root state (add leading batch axes, e.g. (E,) or (T, E)).
+
+    K = candidates, L = leaves, A = action size, D = observation size.
+
+    Attributes:
+      u: (K, A) pre-squash root candidates (for the proposal's log-probability).
+      candidates: (K, A) root candidate actions in the box.
+      log_prob: (K,) log-probability of each candidate under the proposal that drew it.
+      leaf_obs: (L, D) observation at each leaf (raw; normalise before scoring).
+      partial_return: (L,) ``sum_{t<d} gamma^t r_t`` along the path (nothing after an episode end).
+      alive: (L,) the path reached depth d without an episode end (the leaf bootstraps).
+      leaf_candidate: (L,) int32 index of the leaf's root candidate.
+      valid: (L,) bool, no node on the path became non-finite.
+    """
+
+    u: jax.Array
+    candidates: jax.Array
+    log_prob: jax.Array
+    leaf_obs: jax.Array
+    partial_return: jax.Array
+    alive: jax.Array
+    leaf_candidate: jax.Array
+    valid: jax.Array
+
+
+# propose(obs (N, D) raw, key, mean=False) -> (u (N, A), action (N, A), log_prob (N,)).
+ProposeFn = Callable[..., tuple[jax.Array, jax.Array, jax.Array]]
+# score(obs (N, D) raw) -> W (N,)
+ScoreFn = Callable[[jax.Array], jax.Array]
+# step(states (N,), actions (N, A)) -> states (N,): the task's step over a batch of nodes.
+StepFn = Callable[[State, jax.Array], State]
+
+
+def _repeat(tree_of_arrays, n: int):
+    return jax.tree.map(lambda x: jnp.repeat(x, n, axis=0), tree_of_arrays)
+
+
+def _take(tree_of_arrays, idx: jax.Array):
+    return jax.tree.map(lambda x: x[idx], tree_of_arrays)
+
+
+def expand(
+    shape: TreeShape,
+    step: StepFn,
+    root: State,
+    key: jax.Array,
+    propose: ProposeFn,
+    score: ScoreFn | None,
+    gamma: float,
+    action_low: jax.Array,
+    action_high: jax.Array,
+    reward_scale: float = 1.0,
+) -> Tree:
+    """Expand the sampled tree below one root ``State`` (``vmap`` this over envs).
+
+    ``step`` is the task's step over a batch of nodes (``jax.vmap(task.step)``); each level calls it
+    once on the whole frontier.
+
+    ``reward_scale`` multiplies the rewards summed into the partial returns (the learner's reward
+    scaling, so that returns and the value leaf are in the same units). ``score`` (the leaf score on
+    raw observations) is needed only for pruning.
+    """
+    K = shape.num_candidates
+    keys = jax.random.split(key, 2 * shape.depth + 1)
+    obs = jnp.broadcast_to(root.obs, (K,) + root.obs.shape)
+    u, cand, logp = propose(obs, keys[0])
+    if shape.mean_candidate:
+        u0, a0, lp0 = propose(obs[:1], keys[0], mean=True)
+        u, cand, logp = u.at[0].set(u0[0]), cand.at[0].set(a0[0]), logp.at[0].set(lp0[0])
+    nodes = step(jax.tree.map(lambda x: jnp.broadcast_to(x, (K,) + x.shape), root), cand)
+    ret = reward_scale * nodes.reward
+    alive = ~nodes.done
+    valid = ~nodes.nonfinite
+    origin = jnp.arange(K, dtype=jnp.int32)
+    action = cand
+    for level in range(1, shape.depth):
+        b = shape.branching[level]
+        k_act, k_prune = keys[2 * level - 1], keys[2 * level]
+        nodes, ret, alive, valid, origin, action = _repeat((nodes, ret, alive, valid, origin, action), b)
+        n = ret.shape[0]
+        if shape.behaviour == "proposal":
+            _, action, _ = propose(nodes.obs, k_act)
+        elif shape.behaviour == "gaussian":
+            half = 0.5 * (action_high - action_low)
+            noise = shape.gaussian_sigma * half * jax.random.normal(k_act, action.shape)
+            action = jnp.clip(action + noise, action_low, action_high)
+        else:
+            action = jax.random.uniform(k_act, action.shape, minval=action_low, maxval=action_high)
+        nodes = step(nodes, action)
+        ret = ret + (gamma**level) * reward_scale * jnp.where(alive, nodes.reward, 0.0)
+        alive = alive & ~nodes.done
+        valid = valid & ~nodes.nonfinite
+        if shape.max_width and n > shape.max_width:
+            w = score(nodes.obs) if score is not None else jnp.zeros(n)
+            priority = ret + (gamma ** (level + 1)) * jnp.where(alive, w, 0.0)
+            priority = jnp.where(valid, priority, -jnp.inf)
+            gumbel = jax.random.gumbel(k_prune, (n,))
+            _, keep = jax.lax.top_k(priority + gumbel, shape.max_width)
+            nodes, ret, alive, valid, origin, action = _take(
+                (nodes, ret, alive, valid, origin, action), keep)
+    return Tree(u=u, candidates=cand, log_prob=logp, leaf_obs=nodes.obs, partial_return=ret,
+                alive=alive, leaf_candidate=origin, valid=valid)
