@@ -6,7 +6,8 @@ With leaf returns ``G = R + gamma^d W(s_d)`` (``alive`` leaves only bootstrap) a
     C-SoftTreeMax:  l_k = beta gamma^{-d} mean_{i in S_k} G_i
     E-SoftTreeMax:  l_k = log mean_{i in S_k} exp(beta gamma^{-d} G_i)
 
-A candidate with no valid leaf gets ``l_k = NO_LEAF`` (-1e9, probability 0) (if none has one, all logits are 0: uniform).
+A candidate with no valid leaf gets ``l_k = NO_LEAF`` (-1e9, probability 0); if none has one, all
+logits are 0 (uniform).
 Acting samples ``k* ~ softmax(l)``. For PPO, with the proposal's current and acting-time
 log-probabilities of the candidates,
 
