@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 
-from tasks.base import ModelEdit, Task, mjx
+from tasks.base import ModelEdit, Task, mjx, solver_iterations
 
 
 def _no_cup_ground_contacts() -> ModelEdit:
@@ -44,7 +44,9 @@ class Catch(Task):
     task = "catch"
     control_timestep = 0.02
     time_limit = 20.0
-    model_edits: ClassVar[tuple[ModelEdit, ...]] = (_no_cup_ground_contacts(),)
+    model_edits: ClassVar[tuple[ModelEdit, ...]] = (
+        _no_cup_ground_contacts(), solver_iterations(10, 10)
+    )
     divergence_tolerance = 4e-6  # measured 1.3e-6
 
     @functools.cached_property

@@ -12,7 +12,13 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from tasks.base import ModelEdit, Task, mjx, randomize_limited_and_rotational_joints
+from tasks.base import (
+    ModelEdit,
+    Task,
+    mjx,
+    randomize_limited_and_rotational_joints,
+    solver_iterations,
+)
 
 _SPIN_VELOCITY = 15.0  # spinning faster than this (rad/s, clockwise) is rewarded
 _EASY_TARGET_SIZE = 0.07
@@ -135,7 +141,9 @@ class _Finger(Task):
 
 class Spin(_Finger):
     task = "spin"
-    model_edits: ClassVar[tuple[ModelEdit, ...]] = (_spin_settings(), _contacts())
+    model_edits: ClassVar[tuple[ModelEdit, ...]] = (
+        _spin_settings(), _contacts(), solver_iterations(10, 10)
+    )
     divergence_tolerance = 3e-5  # measured 1.2e-5
 
     def initialize_episode(self, key: jax.Array) -> tuple[mjx.Data, dict[str, jax.Array]]:
@@ -201,5 +209,7 @@ class _Turn(_Finger):
 class TurnEasy(_Turn):
     task = "turn_easy"
     target_radius = _EASY_TARGET_SIZE
-    model_edits: ClassVar[tuple[ModelEdit, ...]] = (_turn_settings(_EASY_TARGET_SIZE), _contacts())
+    model_edits: ClassVar[tuple[ModelEdit, ...]] = (
+        _turn_settings(_EASY_TARGET_SIZE), _contacts(), solver_iterations(10, 10)
+    )
     divergence_tolerance = 9e-7  # measured 3.2e-7
