@@ -10,13 +10,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from tasks import rewards
-from tasks.base import ModelEdit, Task, disable_energy, mjx
+from tasks.base import ModelEdit, Task, disable_energy, mjx, solver_iterations
 
 
 class _Cartpole(Task):
     domain = "cartpole"
     time_limit = 10.0
-    model_edits: ClassVar[tuple[ModelEdit, ...]] = (disable_energy(),)
+    # The only constraint is the slider's joint limit: Newton converges in one iteration there.
+    model_edits: ClassVar[tuple[ModelEdit, ...]] = (disable_energy(), solver_iterations(2, 4))
     swing_up: ClassVar[bool]
 
     def initialize_episode(self, key: jax.Array) -> tuple[mjx.Data, dict[str, jax.Array]]:
