@@ -33,7 +33,9 @@ ppo:
 tree:
   depth: 0
 eval:
-  every: 10
+  # A full dm-control episode is 1000 sequential steps (seconds on a GPU, where the batch size hardly
+  # matters): evaluating about 20 times per run keeps it a small part of the wall-clock.
+  every: 50
   num_envs: 128
 train:
   total_env_steps: 60000000

@@ -86,7 +86,7 @@ class PPOConfig:
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    every: int = 10
+    every: int = 50
     """Evaluate every this many iterations (and after the last); 0 disables evaluation."""
     num_envs: int = 128
     """Evaluation episodes per seed and per mode (full episodes from fresh resets)."""
