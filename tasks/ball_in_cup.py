@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 
-from tasks.base import ModelEdit, Task, mjx, solver_iterations
+from tasks.base import ModelEdit, Task, count_contacts, mjx, solver_iterations
 
 
 def _no_cup_ground_contacts() -> ModelEdit:
@@ -29,14 +29,6 @@ def _no_cup_ground_contacts() -> ModelEdit:
         " keeps it more than 0.15 above the ground; dm-control runs never show such a contact.",
         apply,
     )
-
-
-def _n_contacts(model: mjx.Model, data: mjx.Data) -> jax.Array:
-    """MuJoCo's ``ncon`` of ``data``'s configuration: contacts with distance below their margin."""
-    data = mjx.collision(model, mjx.kinematics(model, data))
-    contact = data._impl.contact
-    margin = jnp.asarray(model.geom_margin)[contact.geom].sum(-1)  # the model has no <pair>s
-    return jnp.sum(contact.dist < margin)
 
 
 class Catch(Task):
@@ -70,7 +62,7 @@ class Catch(Task):
             return key, qpos
 
         def penetrating(carry):
-            return _n_contacts(self.model, self._data0.replace(qpos=carry[1])) > 0
+            return count_contacts(self.model, self._data0.replace(qpos=carry[1])) > 0
 
         qpos = jax.lax.while_loop(penetrating, draw, draw((key, self.qpos0)))[1]
         return self.data_from(qpos), {}

@@ -128,6 +128,15 @@ def randomize_limited_and_rotational_joints(
     return qpos
 
 
+def count_contacts(model: mjx.Model, data: mjx.Data) -> jax.Array:
+    """MuJoCo's ``ncon`` at ``data``'s configuration: contacts with distance below their margin
+    (geom margins; the ported models define no explicit ``<pair>``)."""
+    data = mjx.collision(model, mjx.kinematics(model, data))
+    contact = data._impl.contact
+    margin = jnp.asarray(model.geom_margin)[contact.geom].sum(-1)
+    return jnp.sum(contact.dist < margin)
+
+
 def _finish_forward(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     """The acceleration half of ``mjx.forward`` (what ``mj_step2`` computes before integrating)."""
     d = mjx.fwd_actuation(m, d)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Mapping
-from types import SimpleNamespace
 from typing import Any, ClassVar
 
 import jax
@@ -15,6 +14,7 @@ import numpy as np
 from tasks.base import (
     ModelEdit,
     Task,
+    count_contacts,
     mjx,
     randomize_limited_and_rotational_joints,
     solver_iterations,
@@ -71,14 +71,6 @@ def _turn_settings(target_radius: float) -> ModelEdit:
     )
 
 
-def _n_contacts(model: mjx.Model, data: mjx.Data) -> jax.Array:
-    """MuJoCo's ``ncon`` of ``data``'s configuration: contacts with distance below their margin."""
-    data = mjx.collision(model, mjx.kinematics(model, data))
-    contact = data._impl.contact
-    margin = jnp.asarray(model.geom_margin)[contact.geom].sum(-1)  # the model has no <pair>s
-    return jnp.sum(contact.dist < margin)
-
-
 class _Finger(Task):
     domain = "finger"
     control_timestep = 0.02
@@ -96,27 +88,16 @@ class _Finger(Task):
         adr = self._sensor_adr[name]
         return data.sensordata[adr:adr + size]
 
-    @functools.cached_property
-    def _joints(self) -> SimpleNamespace:
-        # The joint table with Python-int types: base.randomize_limited_and_rotational_joints
-        # tests `jtype not in (mjtJoint...)`, always True for a numpy int (the enum's __eq__
-        # rejects it), so it raises on the MjModel itself.
-        m = self.mj_model
-        return SimpleNamespace(
-            njnt=m.njnt, jnt_type=[int(t) for t in m.jnt_type], jnt_qposadr=m.jnt_qposadr,
-            jnt_limited=m.jnt_limited, jnt_range=m.jnt_range,
-        )
-
     def _random_joint_angles(self, key: jax.Array) -> jax.Array:
         """dm-control's ``_set_random_joint_angles``: redraw the joints until nothing touches."""
 
         def draw(carry):
             key, _ = carry
             key, sub = jax.random.split(key)
-            return key, randomize_limited_and_rotational_joints(sub, self._joints, self.qpos0)
+            return key, randomize_limited_and_rotational_joints(sub, self.mj_model, self.qpos0)
 
         def colliding(carry):
-            return _n_contacts(self.model, self._data0.replace(qpos=carry[1])) > 0
+            return count_contacts(self.model, self._data0.replace(qpos=carry[1])) > 0
 
         return jax.lax.while_loop(colliding, draw, draw((key, self.qpos0)))[1]
 

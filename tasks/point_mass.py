@@ -3,32 +3,14 @@
 from __future__ import annotations
 
 import functools
-import types
 from collections.abc import Mapping
 from typing import Any
 
 import jax
 import jax.numpy as jnp
-import mujoco
 
 from tasks import rewards
 from tasks.base import Task, mjx, randomize_limited_and_rotational_joints
-
-
-def _joint_view(mj_model: mujoco.MjModel) -> types.SimpleNamespace:
-    """The joint fields the randomizer reads, with ``jnt_type`` as Python ints.
-
-    ``np.int32 in (mjtJoint.mjJNT_HINGE, mjtJoint.mjJNT_SLIDE)`` is False under mujoco 4.0.1's
-    pybind enums, so `randomize_limited_and_rotational_joints` rejects hinges and slides when
-    handed ``mj_model`` directly.
-    """
-    return types.SimpleNamespace(
-        njnt=mj_model.njnt,
-        jnt_type=[int(t) for t in mj_model.jnt_type],
-        jnt_qposadr=mj_model.jnt_qposadr,
-        jnt_limited=mj_model.jnt_limited,
-        jnt_range=mj_model.jnt_range,
-    )
 
 
 class Easy(Task):
@@ -52,7 +34,7 @@ class Easy(Task):
 
     def initialize_episode(self, key: jax.Array) -> tuple[mjx.Data, dict[str, jax.Array]]:
         # Both (limited) slides uniform in their range; zero velocity.
-        qpos = randomize_limited_and_rotational_joints(key, _joint_view(self.mj_model), self.qpos0)
+        qpos = randomize_limited_and_rotational_joints(key, self.mj_model, self.qpos0)
         return self.data_from(qpos), {}
 
     def get_observation(self, data: mjx.Data, aux: dict[str, jax.Array]) -> Mapping[str, Any]:

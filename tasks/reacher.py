@@ -13,7 +13,6 @@ import numpy as np
 
 from tasks import rewards
 from tasks.base import Task, mjx, randomize_limited_and_rotational_joints
-from tasks.point_mass import _joint_view
 
 
 class _Reacher(Task):
@@ -44,7 +43,7 @@ class _Reacher(Task):
         # uniform angle in [0, 2pi) and a uniform radius in [0.05, 0.2).
         k_joints, k_angle, k_radius = jax.random.split(key, 3)
         qpos = randomize_limited_and_rotational_joints(
-            k_joints, _joint_view(self.mj_model), self.qpos0
+            k_joints, self.mj_model, self.qpos0
         )
         angle = jax.random.uniform(k_angle, (), minval=0, maxval=2 * np.pi)
         radius = jax.random.uniform(k_radius, (), minval=0.05, maxval=0.20)
