@@ -7,11 +7,18 @@
 All access to the trained policy goes through `Policy` (`load_policy` builds it): ``act_fn(mode)``
 is a pure, jittable ``(params, obs, key, state) -> (action, extras)`` of the *raw* observation (the
 run's observation normaliser is applied inside) and the task `State` the observation came from.
-A depth-0 (Gaussian PPO) policy ignores ``state`` and returns no extras; a SoftTreeMax policy will
-expand its tree from ``state`` (``needs_state`` is then true: the dm-control backend builds it with
-`Task.state_from_dm_control`) and return per-step extras -- ``candidate_actions`` (K, A),
-``candidate_weights`` (K,), ``chosen_candidate`` () and scalar statistics such as ``entropy`` and
-``physics_steps`` -- which the recorder stores and evaluation averages.
+A depth-0 (Gaussian PPO) policy ignores ``state`` and returns no extras. A SoftTreeMax policy
+(``tree.depth > 0``) expands its tree from ``state`` with `PPO.act_tree` (``needs_state`` is then
+true: the dm-control backend builds the state with `Task.state_from_dm_control`; the tree reads the
+observation from ``state``) and returns per-step extras, which the recorder stores and evaluation
+averages:
+
+    candidate_actions (K, A)   the root candidates
+    candidate_weights (K,)     their probabilities softmax(l) (sum to 1)
+    chosen_candidate ()        the index k* the mode picked (``mean``: the most probable)
+    entropy ()                 entropy of the candidate distribution
+    tree_edges ()              agent steps of one decision: `TreeShape.edges` + the executed step
+    physics_steps ()           the same in physics steps (x ``task.n_substeps``)
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ import numpy as np
 
 import tasks
 from stmax_mjx import checkpoint as ckpt
-from stmax_mjx import networks
+from stmax_mjx import networks, softtreemax
 from stmax_mjx.config import Config
 from stmax_mjx.ppo import PPO
 from stmax_mjx.train import RunError, Trainer, load_run_config
@@ -101,9 +108,9 @@ class Policy:
     def act_fn(self, mode: str) -> ActFn:
         """Pure ``(params, obs, key, state) -> (action, extras)``; ``obs`` raw, (..., obs_size)."""
         mode, _ = self.resolve_mode(mode)
-        if self.depth > 0:  # pragma: no cover - config validation rejects depth > 0 for now
-            raise EvalError("SoftTreeMax policies (tree.depth > 0) cannot be evaluated yet")
         ppo = _ppo(self.cfg)
+        if self.depth > 0:
+            return _tree_act_fn(ppo, mode)
         lo, hi = self.task.action_low, self.task.action_high
 
         def act(params: Any, obs: jax.Array, key: jax.Array, state: Any = None
@@ -121,13 +128,53 @@ class Policy:
         return self.act_fn(mode)(self.params, obs, key, state)
 
     def describe(self) -> dict[str, Any]:
-        return {"task": self.task.name, "depth": self.depth, "run_dir": str(self.run_dir),
-                "checkpoint": str(self.checkpoint), "iteration": self.iteration,
-                "env_steps": self.env_steps, "seed_index": self.seed_index}
+        out = {"task": self.task.name, "depth": self.depth, "run_dir": str(self.run_dir),
+               "checkpoint": str(self.checkpoint), "iteration": self.iteration,
+               "env_steps": self.env_steps, "seed_index": self.seed_index}
+        if self.depth > 0:
+            t, shape = self.cfg.tree, _ppo(self.cfg).shape
+            out["tree"] = {"branching": list(shape.branching), "variant": t.variant,
+                           "behaviour": t.behaviour, "leaf": t.leaf, "max_width": t.max_width,
+                           "edges": shape.edges, "leaves": shape.num_leaves,
+                           "physics_steps_per_decision": decision_cost(self)["physics_steps"]}
+        return out
+
+
+def decision_cost(policy: Policy) -> dict[str, int]:
+    """Cost of one agent decision: ``tree_edges`` agent steps (`TreeShape.edges` of the expansion,
+    plus the executed step) and ``physics_steps`` (that times ``task.n_substeps``)."""
+    edges = _ppo(policy.cfg).shape.edges if policy.depth > 0 else 0
+    return {"tree_edges": edges + 1, "physics_steps": (edges + 1) * policy.task.n_substeps}
 
 
 def _ppo(cfg: Config) -> PPO:
     return Trainer.for_config(cfg).ppo
+
+
+def _tree_act_fn(ppo: PPO, mode: str) -> ActFn:
+    """SoftTreeMax `ActFn`: one tree per state with `PPO.act_tree` (``state`` unbatched or (N,))."""
+    edges = ppo.shape.edges + 1
+    substeps = ppo.task.n_substeps
+
+    def act(params: Any, obs: jax.Array, key: jax.Array, state: Any = None
+            ) -> tuple[jax.Array, dict[str, jax.Array]]:
+        del obs  # the tree starts from the state (whose observation it is)
+        if state is None:
+            raise EvalError("a SoftTreeMax policy needs the task state to expand its tree")
+        single = state.obs.ndim == 1
+        states = jax.tree.map(lambda x: x[None], state) if single else state
+        action, tree, choice, _, logits = ppo.act_tree(params["net"], params["obs_stats"], states, key,
+                                                       mode)
+        batch = logits.shape[:-1]
+        extras = {"candidate_actions": tree.candidates, "candidate_weights": jax.nn.softmax(logits),
+                  "chosen_candidate": choice, "entropy": softtreemax.entropy(logits),
+                  "tree_edges": jnp.full(batch, edges, jnp.float32),
+                  "physics_steps": jnp.full(batch, edges * substeps, jnp.float32)}
+        if single:
+            action, extras = action[0], {k: v[0] for k, v in extras.items()}
+        return action, extras
+
+    return act
 
 
 def load_policy(run_dir: pathlib.Path | str, checkpoint: int | None = None,
@@ -205,7 +252,8 @@ def rollout_fn(policy: Policy, mode: str, num_steps: int, collect: bool) -> Call
                 out.update(observations=state.obs, actions=action, rewards=reward, extras=extras,
                            **physics(nxt))
             else:
-                out["extras"] = {k: v for k, v in extras.items() if jnp.ndim(v) == 0}
+                out["extras"] = {k: v for k, v in extras.items()
+                                 if jnp.ndim(v) == 0 and k != "chosen_candidate"}
             return (nxt, ret + reward, alive & ~nxt.done), out
 
         carry0 = (state0, jnp.zeros((), jnp.float32), jnp.ones((), bool))
@@ -280,28 +328,36 @@ def evaluate_dm_control(policy: Policy, episodes: int = 2, mode: str = "mean", s
     act = dm_control_act_fn(policy, ran)
     env = policy.task.dm_control_env(seed)
     keys = episode_keys(seed, episodes)
-    returns, lengths = [], []
+    returns, lengths, stats = [], [], []
     t0 = time.perf_counter()
     for ep in range(episodes):
         ts = env.reset()
         ret, t = 0.0, 0
+        sums: dict[str, float] = {}
         while not ts.last():
             obs = np.asarray(control.flatten_observation(ts.observation)["observations"], np.float32)
             if obs.shape != (policy.task.obs_size,):
                 raise EvalError(f"dm-control's {policy.task.name} observation has {obs.size} entries; "
                                 f"the MJX task's has {policy.task.obs_size}")
             state = policy.task.state_from_dm_control(env.physics, t) if policy.needs_state else None
-            action, _ = act(policy.params, obs, keys[ep], t, state)
+            action, extras = act(policy.params, obs, keys[ep], t, state)
+            for k, v in extras.items():
+                if np.ndim(v) == 0 and k != "chosen_candidate":
+                    sums[k] = sums.get(k, 0.0) + float(v)
             ts = env.step(np.asarray(action, np.float64))
             ret += float(ts.reward or 0.0)
             t += 1
         returns.append(ret)
         lengths.append(t)
+        stats.append({k: v / max(t, 1) for k, v in sums.items()})
     wall = time.perf_counter() - t0
-    return {"backend": "dm_control", **policy.describe(), "mode": ran, "mode_requested": mode,
-            "note": note, "seed": seed, "episodes": episodes,
-            "episode_length": policy.task.episode_length, **_stats(np.asarray(returns)),
-            "lengths": lengths, "wall_time_s": wall}
+    result = {"backend": "dm_control", **policy.describe(), "mode": ran, "mode_requested": mode,
+              "note": note, "seed": seed, "episodes": episodes,
+              "episode_length": policy.task.episode_length, **_stats(np.asarray(returns)),
+              "lengths": lengths, "wall_time_s": wall}
+    if stats and stats[0]:
+        result["policy_stats"] = {k: float(np.mean([s[k] for s in stats])) for k in stats[0]}
+    return result
 
 
 def evaluate(policy: Policy, episodes: int = 16, mode: str = "mean", seed: int = 0,
@@ -329,5 +385,5 @@ def format_result(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["BACKENDS", "MODES", "EvalError", "Policy", "evaluate", "evaluate_dm_control",
-           "evaluate_mjx", "format_result", "load_policy", "rollout_fn"]
+__all__ = ["BACKENDS", "MODES", "EvalError", "Policy", "decision_cost", "evaluate",
+           "evaluate_dm_control", "evaluate_mjx", "format_result", "load_policy", "rollout_fn"]

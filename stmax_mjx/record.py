@@ -188,6 +188,18 @@ def _progress(enabled: bool, total: int):
                 dynamic_ncols=True, mininterval=0.5)
 
 
+def _policy_stats(extras: dict[str, np.ndarray], lengths: np.ndarray) -> dict[str, float]:
+    """Mean over the steps inside the episodes of each per-step scalar extra (SoftTreeMax:
+    candidate entropy, tree edges and physics steps per decision)."""
+    out = {}
+    for k, v in extras.items():
+        v = np.asarray(v)
+        if v.ndim == 2 and k not in CANDIDATE_KEYS:  # (episodes, T)
+            inside = np.arange(v.shape[1]) < lengths[:, None]
+            out[k] = float(v[inside].mean()) if inside.any() else float("nan")
+    return out
+
+
 def record(policy: Policy, out: pathlib.Path | str, *, episodes: int = 1, mode: str = "mean",
            camera: int | str | None = None, width: int = 320, height: int = 240,
            fps: float | None = None, max_steps: int | None = None, seed: int = 0,
@@ -200,9 +212,12 @@ def record(policy: Policy, out: pathlib.Path | str, *, episodes: int = 1, mode: 
       chosen at, actions (E, T, A), rewards (E, T), qpos (E, T + 1, nq) and qvel (E, T + 1, nv) from
       the initial state on (``act`` (E, T + 1, na) when the model has activations), and -- for
       SoftTreeMax policies only -- ``candidate_actions`` (E, T, K, A), ``candidate_weights``
-      (E, T, K) and ``chosen_candidate`` (E, T).
+      (E, T, K) (the distribution softmax(l) over the candidates at each step, summing to 1) and
+      ``chosen_candidate`` (E, T) (the executed candidate; under mode ``mean`` the most probable one,
+      the executed action being the weighted mean).
 
-    Returns the summary (also ``summary.json``).
+    Returns the summary (also ``summary.json``); for SoftTreeMax it has ``policy_stats``: the mean
+    candidate entropy, tree edges and physics steps per decision.
     """
     import imageio.v2 as imageio
 
@@ -235,6 +250,7 @@ def record(policy: Policy, out: pathlib.Path | str, *, episodes: int = 1, mode: 
         for k in CANDIDATE_KEYS:
             if k in roll["extras"]:
                 traj[k] = roll["extras"][k]
+        policy_stats = _policy_stats(roll["extras"], lengths)
         physics = {k: with_initial(k) for k in ("qpos", "qvel", "act", "mocap_pos", "mocap_quat")}
         files = []
         t1 = time.perf_counter()
@@ -262,6 +278,7 @@ def record(policy: Policy, out: pathlib.Path | str, *, episodes: int = 1, mode: 
                          "max_steps": steps, "seed": seed, "gl_backend": os.environ.get("MUJOCO_GL")},
             "control_timestep": policy.control_timestep, "episode_length": task.episode_length,
             "videos": files, "trajectory_keys": sorted(traj),
+            **({"policy_stats": policy_stats} if policy_stats else {}),
             "rollout_s": rollout_s, "render_s": render_s,
             "created": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
         }

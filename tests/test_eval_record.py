@@ -238,3 +238,59 @@ def test_bad_input_is_a_one_line_error(case, run, tmp_path, capsys):
     assert _files(tmp_path) == before  # nothing half-written, nothing removed
     assert _files(run) == run_files
     assert (tmp_path / "full" / "keep.txt").read_text() == "mine"
+
+
+# -- SoftTreeMax ------------------------------------------------------------------------------------
+
+TREE = ["tree.depth=1", "tree.branching=[4]", "train.total_env_steps=64"]
+TREE_STEPS = 6
+
+
+@pytest.fixture(scope="module")
+def tree_run(tmp_path_factory) -> pathlib.Path:
+    out = tmp_path_factory.mktemp("eval") / "tree_run"
+    train.train(config.load("pendulum-swingup", overrides=TINY + TREE, preset="none"), out,
+                progress=False)  # pendulum: the cheapest physics to compile a tree rollout of
+    return out
+
+
+def test_softtreemax_policy_records_candidates(tree_run, gl, tmp_path, capsys):
+    import tasks
+
+    task = tasks.load("pendulum-swingup")
+    out = tmp_path / "tree_rec"
+    args = ["--max-steps", str(TREE_STEPS), "--width", str(W), "--height", str(H), "--no-progress"]
+    assert cli.main(["record", str(tree_run), "--out", str(out), "--mode", "sample", *args]) == 0
+    capsys.readouterr()
+    summary = json.loads((out / "summary.json").read_text())
+    with np.load(out / "trajectory.npz") as z:
+        traj = {k: z[k] for k in z.files}
+    assert set(record.CANDIDATE_KEYS) <= set(traj)
+    K, A = 4, task.action_size
+    assert traj["candidate_actions"].shape == (1, TREE_STEPS, K, A)
+    assert traj["candidate_weights"].shape == (1, TREE_STEPS, K)
+    assert traj["chosen_candidate"].shape == (1, TREE_STEPS)
+    np.testing.assert_allclose(traj["candidate_weights"].sum(-1), 1.0, rtol=1e-5)
+    assert (traj["candidate_weights"] >= 0).all()
+    # mode sample executes the chosen candidate
+    chosen = np.take_along_axis(traj["candidate_actions"], traj["chosen_candidate"][..., None, None],
+                                axis=2)[:, :, 0]
+    np.testing.assert_array_equal(traj["actions"], chosen)
+    stats = summary["policy_stats"]
+    assert stats["tree_edges"] == 4 + 1 and stats["physics_steps"] == 5 * task.n_substeps
+    assert 0 <= stats["entropy"] <= np.log(K) + 1e-5
+    assert summary["tree"]["edges"] == 4 and summary["depth"] == 1
+
+
+def test_softtreemax_policy_evaluates_on_mjx_and_dm_control(tree_run, capsys):
+    """In dm-control the tree is expanded from the mirrored MJX state at every step."""
+    import tasks
+
+    task, K = tasks.load("pendulum-swingup"), 4
+    for backend in ("mjx", "dm_control"):
+        argv = ["eval", str(tree_run), "--episodes", "1", "--backend", backend, "--json"]
+        assert cli.main(argv) == 0
+        r = json.loads(capsys.readouterr().out)
+        assert r["lengths"] == [task.episode_length] and np.isfinite(r["return_mean"])
+        assert r["policy_stats"]["physics_steps"] == 5 * task.n_substeps
+        assert 0 <= r["policy_stats"]["entropy"] <= np.log(K) + 1e-5
