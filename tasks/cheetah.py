@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 
 from tasks import rewards
-from tasks.base import ModelEdit, Task, mjx
+from tasks.base import ModelEdit, Task, mjx, solver_iterations
 
 _RUN_SPEED = 10
 _SETTLE_STEPS = 200
@@ -36,7 +36,9 @@ class Run(Task):
     domain = "cheetah"
     task = "run"
     time_limit = 10.0
-    model_edits: ClassVar[tuple[ModelEdit, ...]] = (floor_contacts_only(),)
+    # solver_iterations(4, 4) has the same 10-step divergence and is 1.7x faster again, but its
+    # reset distribution sits at the parity test's std-ratio bound (0.749 vs 0.751 uncapped).
+    model_edits: ClassVar[tuple[ModelEdit, ...]] = (floor_contacts_only(), solver_iterations(8, 8))
     divergence_tolerance = 6e-6  # measured 2.5e-6
 
     def setup(self) -> None:

@@ -11,39 +11,26 @@ import mujoco
 import numpy as np
 
 from tasks import rewards
-from tasks.base import ModelEdit, Task, mjx, randomize_limited_and_rotational_joints
+from tasks.base import (
+    ModelEdit,
+    Task,
+    mjx,
+    randomize_limited_and_rotational_joints,
+    solver_iterations,
+)
 
 _STAND_HEIGHT = 0.6
 _HOP_SPEED = 2
-
-
-def observed_contacts_only() -> ModelEdit:
-    # Bits: 1 = floor, 2 = thigh against torso/nose, 4 = foot against thigh/pelvis.
-    bits = {  # geom: (contype, conaffinity)
-        "torso": (1, 2), "nose": (1, 2), "pelvis": (1, 4),
-        "thigh": (1 | 2, 4), "calf": (1, 0), "foot": (1 | 4, 0),
-    }
-
-    def apply(spec: mujoco.MjSpec) -> None:
-        for geom in spec.geoms:
-            if geom.name in bits:
-                geom.contype, geom.conaffinity = bits[geom.name]
-
-    return ModelEdit(
-        "observed_contacts_only",
-        "Every body geom against the floor plus only the self-contact pairs seen in dm-control "
-        "rollouts (thigh-torso, thigh-nose, foot-thigh, foot-pelvis); torso/nose/pelvis against "
-        "calf and torso/nose against foot are dropped (16 contact slots instead of 21): MJX "
-        "evaluates every candidate pair every step.",
-        apply,
-    )
 
 
 class _Hopper(Task):
     domain = "hopper"
     control_timestep = 0.02
     time_limit = 20.0
-    model_edits: ClassVar[tuple[ModelEdit, ...]] = (observed_contacts_only(),)
+    # Self-contacts do occur (thigh-torso, thigh-nose, foot-thigh, foot-pelvis in dm-control
+    # rollouts); dropping only the never-seen pairs (21 -> 16 contact slots) measured <= 1.1x, so
+    # the contact set is dm-control's.
+    model_edits: ClassVar[tuple[ModelEdit, ...]] = (solver_iterations(8, 8),)
     # Measured 0.16, all of it in `touch`: the parity test reads dm-control's observation after an
     # extra `physics.forward()`, which recomputes touch at the new state, while dm-control's own
     # `env.step` (and this port) report touch from the last substep. Against `env.step`'s
@@ -54,13 +41,14 @@ class _Hopper(Task):
     def setup(self) -> None:
         m = self.mj_model
 
-        def sensor(name: str) -> int:
+        def sensor(name: str, dim: int) -> int:
             sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, name)
-            assert m.sensor_dim[sid] == (3 if name == "torso_subtreelinvel" else 1), name
+            if sid < 0 or m.sensor_dim[sid] != dim:
+                raise ValueError(f"hopper: sensor {name!r} missing or not {dim}-dimensional")
             return int(m.sensor_adr[sid])
 
-        self._speed_adr = sensor("torso_subtreelinvel")
-        self._touch_adr = np.array([sensor("touch_toe"), sensor("touch_heel")])
+        self._speed_adr = sensor("torso_subtreelinvel", 3)  # x of the subtree linear velocity
+        self._touch_adr = np.array([sensor("touch_toe", 1), sensor("touch_heel", 1)])
         self._torso = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "torso")
         self._foot = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "foot")
 

@@ -10,7 +10,13 @@ import jax.numpy as jnp
 import mujoco
 
 from tasks import rewards
-from tasks.base import ModelEdit, Task, mjx, randomize_limited_and_rotational_joints
+from tasks.base import (
+    ModelEdit,
+    Task,
+    mjx,
+    randomize_limited_and_rotational_joints,
+    solver_iterations,
+)
 
 _STAND_HEIGHT = 1.2
 _WALK_SPEED = 1
@@ -21,7 +27,7 @@ class _Walker(Task):
     domain = "walker"
     control_timestep = 0.025
     time_limit = 25.0
-    model_edits: ClassVar[tuple[ModelEdit, ...]] = ()
+    model_edits: ClassVar[tuple[ModelEdit, ...]] = (solver_iterations(8, 8),)
     divergence_tolerance = 3e-3  # measured 1.35e-3
     move_speed: ClassVar[float]
 
