@@ -358,3 +358,48 @@ def test_pruning_keeps_max_width_valid_nodes_with_their_root_candidates():
         assert len(set(survivors)) == width, "sampled without replacement"
         seen.update(survivors)
     assert len(seen) > width, "different keys prune differently"
+
+
+# -- behaviour policies (on a 1-D chain whose leaf position is the sum of its actions) -------------
+
+
+def _chain_state(x):
+    x = jnp.asarray(x, jnp.float32)
+    return tasks.State(data=x, obs=x[None], reward=jnp.zeros((), jnp.float32),
+                       terminated=jnp.zeros((), bool), truncated=jnp.zeros((), bool),
+                       step=jnp.zeros((), jnp.int32), aux={}, nonfinite=jnp.zeros((), bool))
+
+
+def _chain_step(state, action):
+    return _chain_state(state.data + action[0])
+
+
+def _noisy_propose(obs, key, mean=False):
+    """Proposal N(0.1, 0.05^2) in [-1, 1]; its mean with ``mean=True``; log-prob of the sample."""
+    n = obs.shape[0]
+    u = jnp.full((n, 1), 0.1) if mean else 0.1 + 0.05 * jax.random.normal(key, (n, 1))
+    return u, jnp.clip(u, -1, 1), -0.5 * ((u[:, 0] - 0.1) / 0.05) ** 2
+
+
+@pytest.mark.parametrize("behaviour", ["gaussian", "uniform"])
+def test_behaviour_actions_inside_the_tree(behaviour):
+    """Level-2 actions: parent action + N(0, (sigma * half-width)^2) clipped to the box, or uniform in
+    the box; the root candidate 0 is the proposal mean with ``mean_candidate``."""
+    shape = TreeShape((16, 256), behaviour=behaviour, gaussian_sigma=0.25, mean_candidate=True)
+    lo, hi = np.array([-1.0], np.float32), np.array([1.0], np.float32)
+    x0 = 0.5
+    tree = _np(jax.jit(lambda k: expand(shape, jax.vmap(_chain_step), _chain_state(x0), k,
+                                        _noisy_propose, None, GAMMA, lo, hi))(jax.random.key(4)))
+    assert tree.candidates[0, 0] == np.float32(0.1) and tree.u[0, 0] == np.float32(0.1)
+    assert tree.log_prob[0] == 0.0
+    parent = tree.candidates[tree.leaf_candidate, 0]
+    second = tree.leaf_obs[:, 0] - x0 - parent  # the level-2 action of each leaf
+    assert (second >= -1 - 1e-5).all() and (second <= 1 + 1e-5).all()
+    n = second.size
+    if behaviour == "gaussian":  # parents within ~0.1 +- 0.2: clipping at +-1 is > 2.8 sigma away
+        noise = second - parent
+        np.testing.assert_allclose(noise.mean(), 0, atol=4 * 0.25 / np.sqrt(n))
+        np.testing.assert_allclose(noise.std(), 0.25, rtol=0.05)
+    else:
+        np.testing.assert_allclose(second.mean(), 0, atol=4 * np.sqrt(1 / 3 / n))
+        np.testing.assert_allclose(second.var(), 1 / 3, rtol=0.1)
