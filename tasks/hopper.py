@@ -35,7 +35,7 @@ class _Hopper(Task):
     # extra `physics.forward()`, which recomputes touch at the new state, while dm-control's own
     # `env.step` (and this port) report touch from the last substep. Against `env.step`'s
     # observation the 10-step divergence is 3e-5.
-    divergence_tolerance = 0.4
+    divergence_tolerance = 1e-4  # measured 2.9e-05 (against env.step's own observation)
     hopping: ClassVar[bool]
 
     def setup(self) -> None:

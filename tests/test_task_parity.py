@@ -5,8 +5,10 @@
    MJX task's on ``state_from_dm_control``. Tolerance: 1e-4 relative (``rtol``) with a 1e-5 absolute
    floor for entries near zero (float32 MJX against float64 dm-control).
 2. Divergence: from the same visited states both step ``DIVERGENCE_STEPS`` agent steps with the same
-   actions; the observation divergence stays within the task's measured ``divergence_tolerance``.
-3. Initial states: moments of the reset observation match dm-control's ``initialize_episode``.
+   actions; the divergence of the MJX observation from the one dm-control's ``env.step`` returns
+   stays within the task's measured ``divergence_tolerance``.
+3. Initial states: mean (within 5 standard errors) and interquartile range of every reset
+   observation entry match dm-control's ``initialize_episode``.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ RTOL, ATOL = 1e-4, 1e-5
 N_STEPS = 120        # random-action steps of each dm-control episode
 CHECK_EVERY = 4      # compare reward/observation at every 4th visited state
 DIVERGE_AT = (20, 60, 100)
-N_RESETS = 256
+N_RESETS = 512
 
 
 def _dm_obs(env) -> tuple[np.ndarray, float]:
@@ -75,8 +77,10 @@ def test_reward_observation_and_divergence(name):
                 pending[t] = _rollout_fn(name)(state, acts)
         if t - DIVERGENCE_STEPS + 1 in pending:
             start = t - DIVERGENCE_STEPS + 1
-            env.step(actions[t])
-            obs, _ = _dm_obs(env)
+            # dm-control's own step observation: acceleration-stage sensors (touch) come from the
+            # last substep there, as in Task.step (a physics.forward() would recompute them).
+            timestep = env.step(actions[t])
+            obs = np.asarray(flatten_observation(timestep.observation)["observations"], np.float64)
             mjx_obs = np.asarray(pending.pop(start))[-1]
             divergence[start] = float(np.max(np.abs(mjx_obs - obs) / (1 + np.abs(obs))))
             continue
@@ -99,6 +103,8 @@ def test_initial_state_distribution(name):
     se = np.sqrt((dm.var(0) + ours.var(0)) / N_RESETS)
     np.testing.assert_array_less(np.abs(ours.mean(0) - dm.mean(0)), 5 * se + 1e-4,
                                  err_msg=f"{name}: mean of the initial observation")
-    spread = dm.std(0) > 1e-3
-    ratio = ours.std(0)[spread] / dm.std(0)[spread]
-    assert np.all((ratio > 0.75) & (ratio < 1.33)), f"{name}: std ratio {ratio}"
+    # Spread: interquartile ranges (robust to the heavy tails of e.g. contact forces at reset).
+    iqr = lambda x: np.subtract(*np.percentile(x, [75, 25], axis=0))  # noqa: E731
+    spread = iqr(dm) > 1e-3
+    ratio = iqr(ours)[spread] / iqr(dm)[spread]
+    assert np.all((ratio > 0.8) & (ratio < 1.25)), f"{name}: interquartile-range ratio {ratio}"
