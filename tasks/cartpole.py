@@ -16,6 +16,7 @@ from tasks.base import ModelEdit, Task, disable_energy, mjx, solver_iterations
 class _Cartpole(Task):
     domain = "cartpole"
     time_limit = 10.0
+    divergence_tolerance = 3e-7  # measured 1.2e-07 (swingup), 5.7e-08 (balance)
     # The only constraint is the slider's joint limit: Newton converges in one iteration there.
     model_edits: ClassVar[tuple[ModelEdit, ...]] = (disable_energy(), solver_iterations(2, 4))
     swing_up: ClassVar[bool]
