@@ -134,8 +134,8 @@ class TreeConfig:
     leaf_hidden: tuple[int, ...] = (256, 256)
     """Hidden sizes of the learned leaf head (leaf: learned)."""
     memory_budget_gb: float = 16.0
-    """Refuse configs whose stored tree context (E x T x leaves x obs floats per seed, all
-    seeds) exceeds this many GiB."""
+    """Refuse configs whose tree memory (stored context E x T x leaves x obs, plus the physics data
+    of the widest level during expansion; all seeds) exceeds this many GiB."""
 
     def shape_branching(self) -> tuple[int, ...]:
         """``branching`` padded/cut to ``depth`` entries."""
@@ -414,8 +414,11 @@ def validate(cfg: Config) -> None:
 
 
 def tree_memory_bytes(cfg: Config) -> int:
-    """Bytes of one iteration's stored tree context, all seeds: E x T x (leaves x (obs + 3) +
-    candidates x (2 A + 1)) float32 values."""
+    """Bytes the tree adds to one iteration, all seeds: the stored context, E x T x (leaves x
+    (obs + 3) + candidates x (2 A + 1)) float32 values, plus the physics data of the widest level
+    while a tree is expanded (E x max width x one MJX data)."""
+    import jax
+
     import tasks
     from stmax_mjx.tree import TreeShape
 
@@ -423,7 +426,11 @@ def tree_memory_bytes(cfg: Config) -> int:
     obs, act = task.obs_size, task.action_size
     shape = TreeShape(cfg.tree.shape_branching(), max_width=cfg.tree.max_width)
     per_decision = shape.num_leaves * (obs + 3) + shape.num_candidates * (2 * act + 1)
-    return 4 * per_decision * cfg.batch_size * cfg.train.num_seeds
+    widest = max(w * b for w, b in zip((1, *shape.widths()), shape.branching, strict=False))
+    data_bytes = sum(x.nbytes for x in jax.tree.leaves(task.reset(jax.random.key(0)).data))
+    stored = 4 * per_decision * cfg.batch_size
+    expanding = widest * data_bytes * cfg.env.num_envs
+    return (stored + expanding) * cfg.train.num_seeds
 
 
 def check_tree_memory(cfg: Config) -> None:
@@ -434,9 +441,10 @@ def check_tree_memory(cfg: Config) -> None:
 
         leaves = TreeShape(cfg.tree.shape_branching(), max_width=cfg.tree.max_width).num_leaves
         raise ConfigError(
-            f"tree.memory_budget_gb: the stored tree context needs {need / 2**30:.1f} GiB "
-            f"(E={cfg.env.num_envs} x T={cfg.ppo.num_steps} x {leaves} leaves x obs, "
-            f"{cfg.train.num_seeds} seed(s)) > budget {cfg.tree.memory_budget_gb} GiB; lower "
+            f"tree.memory_budget_gb: the tree needs {need / 2**30:.1f} GiB (stored context "
+            f"E={cfg.env.num_envs} x T={cfg.ppo.num_steps} x {leaves} leaves x obs, plus the physics "
+            f"data of the widest level, {cfg.train.num_seeds} seed(s)) > budget "
+            f"{cfg.tree.memory_budget_gb} GiB; lower "
             "env.num_envs, ppo.num_steps, tree.branching or tree.max_width, or raise the budget")
 
 

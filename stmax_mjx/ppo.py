@@ -290,6 +290,8 @@ class PPO:
         if self.depth:
             tree = mb["tree"]
             proposal = networks.log_prob(tree.u, mean[:, None], std[:, None], lo, hi)  # (B, K)
+            if self.cfg.tree.mean_candidate:  # candidate 1 was not sampled: no density correction
+                proposal = proposal.at[:, 0].set(tree.log_prob[:, 0])
             corrected = softtreemax.corrected_logits(self.tree_logits(params, tree), proposal,
                                                      tree.log_prob)
             logp = softtreemax.log_prob(corrected, mb["choice"])

@@ -80,8 +80,9 @@ class TreeShape:
 
     @property
     def edges(self) -> int:
-        """Task steps (tree edges) of one expansion: ``sum_l width_l`` (pruned levels are expanded
-        from the kept nodes, so a level costs ``min(prev * b_l, ...)`` before pruning)."""
+        """Task steps (tree edges) of one expansion: ``sum_l width_{l-1} * b_l``, where
+        ``width_{l-1}`` is the previous level's width after pruning (``width_0 = 1``): a pruned
+        level is stepped in full and pruned afterwards."""
         total, n = 0, 1
         for b in self.branching:
             total += n * b

@@ -101,3 +101,19 @@ def test_every_field_is_documented():
     walk(config.to_dict(config.Config()))
     missing = [k for k in flat_keys if k not in docs]
     assert not missing, f"undocumented config keys: {missing}"
+
+
+def test_tree_config_checks():
+    cfg = config.load("cartpole-swingup", overrides=["tree.depth=2", "tree.branching=[16,4]"], preset="gpu")
+    assert cfg.tree.shape_branching() == (16, 4)
+    assert config.load("cartpole-swingup", overrides=["tree.depth=3", "tree.branching=[8,2]"],
+                       preset="none").tree.shape_branching() == (8, 2, 2)
+    with pytest.raises(ConfigError, match=r"tree\.memory_budget_gb: the tree needs .* GiB .* lower"):
+        config.load("walker-walk", overrides=["tree.depth=3", "tree.branching=[64,8,4]"], preset="gpu")
+    with pytest.raises(ConfigError, match=r"tree\.branching: 3 widths for depth 2"):
+        config.load("cartpole-swingup", overrides=["tree.depth=2", "tree.branching=[4,2,2]"], preset="none")
+    with pytest.raises(ConfigError, match=r"tree\.max_width"):
+        config.load("cartpole-swingup", overrides=["tree.depth=2", "tree.branching=[8,2]",
+                                                   "tree.max_width=4"], preset="none")
+    with pytest.raises(ConfigError, match=r"tree\.variant: 'F' is not one of"):
+        config.load("cartpole-swingup", overrides=["tree.variant=F"], preset="none")
