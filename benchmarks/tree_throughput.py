@@ -58,6 +58,7 @@ from _common import (  # noqa: E402
 import tasks  # noqa: E402
 from stmax_mjx import config  # noqa: E402
 from stmax_mjx.ppo import PPO  # noqa: E402
+from stmax_mjx.train import device_peak_bytes  # noqa: E402
 from stmax_mjx.tree import TreeShape  # noqa: E402
 from tasks.base import mjx  # noqa: E402
 
@@ -107,14 +108,6 @@ def _time(compiled: dict[str, Any], args: dict[str, tuple], repeats: int) -> dic
             jax.block_until_ready(fn(*args[label]))
             best[label] = min(best[label], time.perf_counter() - t0)
     return best
-
-
-def _device_peak() -> int | None:
-    try:
-        stats = jax.devices()[0].memory_stats()
-    except Exception:
-        return None
-    return int(stats["peak_bytes_in_use"]) if stats and "peak_bytes_in_use" in stats else None
 
 
 def bare_physics(task: tasks.Task, shape: TreeShape):
@@ -189,7 +182,7 @@ def bench_row(name: str, branching: tuple[int, ...], max_width: int, envs: int, 
                    expand_bytes=b_tree, mjx_bytes=b_mjx)
     if train:
         row.update(_train_row(ppo, ts, repeats))
-    row["device_peak_bytes"] = _device_peak()
+    row["device_peak_bytes"] = device_peak_bytes()
     return row
 
 

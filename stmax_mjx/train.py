@@ -170,7 +170,8 @@ def _mean_over_seeds(metrics: dict[str, jax.Array]) -> dict[str, float]:
     return out
 
 
-def _device_memory() -> int | None:
+def device_peak_bytes() -> int | None:
+    """Peak bytes in use on the first device, where JAX exposes it (GPU), else None."""
     try:
         stats = jax.devices()[0].memory_stats()
     except Exception:
@@ -254,7 +255,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
         "first_iteration_s": compile_time,
         "steps_per_s": (done_iters - 1) * steps_per_iter * cfg.train.num_seeds / steady_time
         if done_iters > 1 and steady_time > 0 else None,
-        "device": jax.devices()[0].device_kind, "peak_device_bytes": _device_memory(),
+        "device": jax.devices()[0].device_kind, "peak_device_bytes": device_peak_bytes(),
         "complete": end == n_iter,
     }
     evals = [r for r in read_metrics(out) if r["kind"] == "eval"]
