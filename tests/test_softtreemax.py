@@ -29,6 +29,8 @@ from stmax_mjx.ppo import PPO, gae
 from stmax_mjx.tree import TreeShape, expand
 from tasks.base import State
 
+pytestmark = pytest.mark.usefixtures("no_cache_writes")  # see tests/conftest.py
+
 # -- 1. logits against NumPy ---------------------------------------------------------------------
 
 

@@ -34,6 +34,8 @@ import tasks
 from stmax_mjx import softtreemax
 from stmax_mjx.tree import TreeShape, expand
 
+pytestmark = pytest.mark.usefixtures("no_cache_writes")  # see tests/conftest.py
+
 RTOL, ATOL = 1e-4, 1e-5
 GAMMA = 0.9
 SCALE = 2.0  # reward_scale: partial returns are in scaled units
