@@ -154,3 +154,17 @@ def table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str, str]
             cells.append("" if v is None else format(v, fmt) if fmt else str(v))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def finish(payload: dict[str, Any], columns: Sequence[tuple[str, str, str]], out: pathlib.Path,
+           label: Callable[[dict[str, Any]], str]) -> int:
+    """Print the table of the rows without errors, then each error (``label(row)`` names it), then
+    where the JSON went; exit code 1 if any row failed."""
+    print()
+    print(table([r for r in payload["rows"] if "error" not in r], columns))
+    errors = [r for r in payload["rows"] if "error" in r]
+    for r in errors:
+        print(f"ERROR {label(r)}: {r['error']}")
+    print(f"\nwrote {out}")
+    return 1 if errors else 0
+

@@ -30,6 +30,7 @@ from _common import (  # noqa: E402
     GPU_BATCH_SIZES,
     RESULTS,
     device_slug,
+    finish,
     header,
     initial_states,
     measure,
@@ -37,7 +38,6 @@ from _common import (  # noqa: E402
     on_accelerator,
     parse_ints,
     parse_names,
-    table,
     task_rollout,
     write_json,
 )
@@ -124,13 +124,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"(compile {row['task_compile_s']:.1f}s / {row['mjx_compile_s']:.1f}s)",
                       flush=True)
 
-    print()
-    print(table([r for r in payload["rows"] if "error" not in r], COLUMNS))
-    errors = [r for r in payload["rows"] if "error" in r]
-    for r in errors:
-        print(f"ERROR {r['task']} batch {r['batch_size']}: {r['error']}")
-    print(f"\nwrote {out}")
-    return 1 if errors else 0
+    return finish(payload, COLUMNS, out, lambda r: f"{r['task']} batch {r['batch_size']}")
 
 
 if __name__ == "__main__":

@@ -26,12 +26,12 @@ import jax  # noqa: E402
 from _common import (  # noqa: E402
     RESULTS,
     device_slug,
+    finish,
     header,
     initial_states,
     measure,
     on_accelerator,
     parse_names,
-    table,
     task_rollout,
     write_json,
 )
@@ -125,13 +125,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"without {r['without_sps']:>12,.0f}, speedup {r['speedup']:.2f}",
                       flush=True)
 
-    print()
-    print(table([r for r in payload["rows"] if "error" not in r], COLUMNS))
-    errors = [r for r in payload["rows"] if "error" in r]
-    for r in errors:
-        print(f"ERROR {r['task']}: {r['error']}")
-    print(f"\nwrote {out}")
-    return 1 if errors else 0
+    return finish(payload, COLUMNS, out, lambda r: r['task'])
 
 
 if __name__ == "__main__":

@@ -31,10 +31,6 @@ class _Hopper(Task):
     # rollouts); dropping only the never-seen pairs (21 -> 16 contact slots) measured <= 1.1x, so
     # the contact set is dm-control's.
     model_edits: ClassVar[tuple[ModelEdit, ...]] = (solver_iterations(8, 8),)
-    # Measured 0.16, all of it in `touch`: the parity test reads dm-control's observation after an
-    # extra `physics.forward()`, which recomputes touch at the new state, while dm-control's own
-    # `env.step` (and this port) report touch from the last substep. Against `env.step`'s
-    # observation the 10-step divergence is 3e-5.
     divergence_tolerance = 1e-4  # measured 2.9e-05 (against env.step's own observation)
     hopping: ClassVar[bool]
 
