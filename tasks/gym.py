@@ -77,7 +77,24 @@ def _spaces(task: Task) -> tuple[gymnasium.spaces.Box, gymnasium.spaces.Box]:
 # -- single environment ----------------------------------------------------------------------------
 
 
-class TaskEnv(gymnasium.Env):
+class _HoldsState:
+    """The current MJX state of an env (``State`` or ``BatchState``), settable, e.g. to start from
+    chosen states; reading it before ``reset()`` is an error."""
+
+    _state = None
+
+    @property
+    def state(self):
+        if self._state is None:
+            raise RuntimeError("call reset() first")
+        return self._state
+
+    @state.setter
+    def state(self, value) -> None:
+        self._state = value
+
+
+class TaskEnv(_HoldsState, gymnasium.Env):
     """One environment of a task as a `gymnasium.Env` (numpy in and out).
 
     Args:
@@ -115,17 +132,6 @@ class TaskEnv(gymnasium.Env):
         self._render_model: mujoco.MjModel | None = None
         self._render_data: mujoco.MjData | None = None
         self._renderer: mujoco.Renderer | None = None
-
-    @property
-    def state(self) -> State:
-        """The current MJX `State` (settable, e.g. to start from a chosen state)."""
-        if self._state is None:
-            raise RuntimeError("call reset() first")
-        return self._state
-
-    @state.setter
-    def state(self, value: State) -> None:
-        self._state = value
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -183,7 +189,7 @@ class TaskEnv(gymnasium.Env):
 # -- vector environment ----------------------------------------------------------------------------
 
 
-class TaskVectorEnv(VectorEnv):
+class TaskVectorEnv(_HoldsState, VectorEnv):
     """``num_envs`` environments of a task as one `gymnasium.vector.VectorEnv` over `BatchedEnv`.
 
     Args:
@@ -219,17 +225,6 @@ class TaskVectorEnv(VectorEnv):
         self.render_mode = None
         self._state: BatchState | None = None
         self._nonfinite_count = np.zeros(self.num_envs, np.int64)
-
-    @property
-    def state(self) -> BatchState:
-        """The current `BatchState` (settable, e.g. to start from chosen states)."""
-        if self._state is None:
-            raise RuntimeError("call reset() first")
-        return self._state
-
-    @state.setter
-    def state(self, value: BatchState) -> None:
-        self._state = value
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
