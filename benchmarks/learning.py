@@ -1,14 +1,21 @@
 """Learning benchmark: evaluation return against env steps and wall-clock, by task and tree depth.
 
     python benchmarks/learning.py cartpole-swingup walker-walk --depths 0 --seeds 5 --out DIR
+    python benchmarks/learning.py cartpole-swingup --depths 1,2 --set tree.variant=E --out DIR
+    python benchmarks/learning.py --report --out DIR          # table and plots of what DIR holds
 
 Each (task, depth) is one `stmax train` run with ``--seeds N`` vmapped seeds (the task's config with
 its GPU-sized top level unless ``--preset`` says otherwise, ``tree.depth`` set, plus ``--set``
-overrides), written to ``DIR/<task>-depth<d>/``. The script then prints a table (deterministic
-evaluation return, mean +- std over seeds, at the end and at fixed env-step budgets; env steps per
-second of training; wall-clock; peak device memory) and writes ``DIR/learning.json``. Results of each
-run are on disk as soon as it finishes, so an interrupted benchmark keeps what it measured; a run
-directory that already holds a complete run is reused, not retrained (``--force`` retrains).
+overrides), written to ``DIR/<task>-depth<d>[-E]/`` (``-E`` for the E-variant). The script then
+prints a table (deterministic evaluation return, mean +- std over seeds, at the end and at fixed
+env-step budgets; task steps per decision; env steps per second of training; wall-clock; peak device
+memory), writes ``DIR/learning.json`` and, per task, ``DIR/learning-<task>-steps.png`` and
+``-time.png`` (return against env steps and against wall-clock, min..max band over seeds).
+
+Results of each run are on disk as they come (``metrics.jsonl`` per iteration), so an interrupted
+benchmark keeps what it measured: ``--report`` trains nothing and tabulates every run directory in
+``DIR``, a run cut short included (marked ``partial``). A run directory that already holds a complete
+run is reused, not retrained (``--force`` retrains).
 """
 
 from __future__ import annotations
@@ -23,6 +30,7 @@ import numpy as np
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from stmax_mjx import config, train  # noqa: E402
+from stmax_mjx.tree import TreeShape  # noqa: E402
 
 
 def curve(run_dir: pathlib.Path, mode: str = "mean") -> dict[str, list[float]]:
@@ -34,6 +42,7 @@ def curve(run_dir: pathlib.Path, mode: str = "mean") -> dict[str, list[float]]:
         "time": [r["time"] for r in rows],
         "mean": per_seed.mean(1).tolist() if rows else [],
         "std": per_seed.std(1).tolist() if rows else [],
+        "per_seed": per_seed.tolist(),
     }
 
 
@@ -43,9 +52,62 @@ def at_budget(c: dict[str, list[float]], steps: int) -> tuple[float, float] | No
     return (c["mean"][idx[-1]], c["std"][idx[-1]]) if idx else None
 
 
+def run_name(cfg: config.Config) -> str:
+    name = f"{cfg.task}-depth{cfg.tree.depth}"
+    return name + "-E" if cfg.tree.depth and cfg.tree.variant == "E" else name
+
+
+def task_steps_per_decision(cfg: config.Config) -> int:
+    """Task steps one agent decision costs: the tree's edges plus the executed step."""
+    t = cfg.tree
+    if not t.depth:
+        return 1
+    return 1 + TreeShape(t.shape_branching(), t.behaviour, t.max_width).edges
+
+
+def partial_summary(run_dir: pathlib.Path, cfg: config.Config) -> dict:
+    """What ``summary.json`` would say, from ``metrics.jsonl``, for a run cut short."""
+    rows = [r for r in train.read_metrics(run_dir) if r["kind"] == "train"]
+    steady = [r["sps"] for r in rows[1:]]
+    return {
+        "task": cfg.task, "iterations": rows[-1]["iteration"] if rows else 0,
+        "env_steps_per_seed": rows[-1]["env_steps"] if rows else 0, "num_seeds": cfg.train.num_seeds,
+        "wall_time_s": rows[-1]["time"] if rows else 0.0,
+        # harmonic mean of the per-iteration rates = total steps / total time
+        "steps_per_s": len(steady) / sum(1 / s for s in steady) if steady else None,
+        "device": "?", "peak_device_bytes": None, "complete": False,
+    }
+
+
+def result(run_dir: pathlib.Path, budgets: list[int]) -> dict:
+    cfg = train.load_run_config(run_dir)
+    path = run_dir / "summary.json"
+    summary = json.loads(path.read_text()) if path.is_file() else partial_summary(run_dir, cfg)
+    c = curve(run_dir)
+    return {"task": cfg.task, "depth": cfg.tree.depth, "variant": cfg.tree.variant if cfg.tree.depth else "",
+            "branching": list(cfg.tree.shape_branching()), "seeds": cfg.train.num_seeds,
+            "task_steps_per_decision": task_steps_per_decision(cfg), "run": run_dir.name,
+            "summary": summary, "curve": c, "curve_sample": curve(run_dir, "sample"),
+            "budgets": {str(b): at_budget(c, b) for b in budgets}}
+
+
+def plots(results: list[dict], out: pathlib.Path) -> list[pathlib.Path]:
+    from stmax_mjx import plot
+
+    written = []
+    for task in dict.fromkeys(r["task"] for r in results):
+        dirs = [out / r["run"] for r in results if r["task"] == task and r["curve"]["mean"]]
+        if not dirs:
+            continue
+        for x in plot.X_AXES:
+            written.append(plot.plot_runs(dirs, out / f"learning-{task}-{x}.png", x=x,
+                                          title=f"{task}: deterministic eval return"))
+    return written
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("tasks", nargs="+")
+    p.add_argument("tasks", nargs="*")
     p.add_argument("--depths", default="0", help="comma-separated tree depths")
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--steps", type=int, help="env steps per seed (default: the task's config)")
@@ -54,48 +116,68 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE")
     p.add_argument("--out", default="benchmarks/results/learning")
     p.add_argument("--force", action="store_true", help="retrain runs that already exist")
+    p.add_argument("--report", action="store_true",
+                   help="train nothing: table and plots of the run directories in --out")
     args = p.parse_args(argv)
     out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     budgets = [int(float(b)) for b in args.budgets.split(",") if b]
-    results = []
-    for task in args.tasks:
-        for depth in (int(d) for d in args.depths.split(",")):
-            overrides = [f"tree.depth={depth}", f"train.num_seeds={args.seeds}", *args.set]
-            if args.steps:
-                overrides.append(f"train.total_env_steps={args.steps}")
-            cfg = config.load(task, overrides=overrides, preset=args.preset)
-            run_dir = out / f"{task}-depth{depth}"
+    if args.report:
+        if not out.is_dir():
+            p.error(f"--out {out} does not exist")
+        dirs = sorted(d for d in out.iterdir() if (d / "config.yaml").is_file())
+        if args.tasks:
+            dirs = [d for d in dirs if train.load_run_config(d).task in args.tasks]
+        if not dirs:
+            p.error(f"no run directories in {out}")
+        results = [result(d, budgets) for d in dirs]
+    else:
+        if not args.tasks:
+            p.error("name at least one task (or pass --report)")
+        try:
+            depths = [int(d) for d in args.depths.split(",")]
+            cfgs = [config.load(task, overrides=[f"tree.depth={depth}", f"train.num_seeds={args.seeds}",
+                                                 *args.set,
+                                                 *([f"train.total_env_steps={args.steps}"] if args.steps
+                                                   else [])], preset=args.preset)
+                    for task in args.tasks for depth in depths]
+        except (ValueError, config.ConfigError) as e:  # every config is checked before any training
+            p.error(str(e))
+        out.mkdir(parents=True, exist_ok=True)
+        results = []
+        for cfg in cfgs:
+            run_dir = out / run_name(cfg)
             if (run_dir / "summary.json").is_file() and not args.force:
-                summary = json.loads((run_dir / "summary.json").read_text())
                 print(f"[learning] reusing {run_dir}", file=sys.stderr)
             else:
-                print(f"[learning] {task} depth {depth}: {args.seeds} seeds x "
+                print(f"[learning] {cfg.task} depth {cfg.tree.depth}: {args.seeds} seeds x "
                       f"{cfg.num_iterations * cfg.batch_size} env steps -> {run_dir}", file=sys.stderr)
-                summary = train.train(cfg, run_dir, force=True, progress=True)
-            c = curve(run_dir)
-            results.append({"task": task, "depth": depth, "seeds": args.seeds, "summary": summary,
-                            "curve": c, "curve_sample": curve(run_dir, "sample"),
-                            "budgets": {str(b): at_budget(c, b) for b in budgets}})
+                train.train(cfg, run_dir, force=True, progress=True)
+            results.append(result(run_dir, budgets))
             (out / "learning.json").write_text(json.dumps(results, indent=2))
+    (out / "learning.json").write_text(json.dumps(results, indent=2))
     print_table(results, budgets)
+    for path in plots(results, out):
+        print(f"[learning] wrote {path}", file=sys.stderr)
     return 0
 
 
 def print_table(results: list[dict], budgets: list[int]) -> None:
-    head = ["task", "depth", "seeds", "env steps", "final return", *[f"@{b / 1e6:g}M" for b in budgets],
-            "steps/s", "wall s", "peak MiB", "device"]
+    head = ["task", "depth", "variant", "seeds", "env steps", "final return",
+            *[f"@{b / 1e6:g}M" for b in budgets], "task steps / decision", "steps/s", "wall s",
+            "peak MiB", "device"]
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for r in results:
         s, c = r["summary"], r["curve"]
         final = f"{c['mean'][-1]:.1f} ± {c['std'][-1]:.1f}" if c["mean"] else "-"
-        cells = [r["task"], str(r["depth"]), str(r["seeds"]), f"{s['env_steps_per_seed']:.3g}", final]
+        steps = f"{s['env_steps_per_seed']:.3g}" + ("" if s.get("complete", True) else " (partial)")
+        cells = [r["task"], str(r["depth"]), r["variant"] or "-", str(r["seeds"]), steps, final]
         for b in budgets:
             v = r["budgets"][str(b)]
             cells.append(f"{v[0]:.1f} ± {v[1]:.1f}" if v else "-")
         mem = s.get("peak_device_bytes")
-        cells += [f"{s['steps_per_s']:.3g}" if s.get("steps_per_s") else "-", f"{s['wall_time_s']:.0f}",
+        cells += [str(r["task_steps_per_decision"]),
+                  f"{s['steps_per_s']:.3g}" if s.get("steps_per_s") else "-", f"{s['wall_time_s']:.0f}",
                   f"{mem / 2**20:.0f}" if mem else "-", s.get("device", "?")]
         print("| " + " | ".join(cells) + " |")
 

@@ -39,7 +39,10 @@ def _pyplot():
 
 def run_label(run_dir: pathlib.Path) -> str:
     cfg = load_run_config(run_dir)
-    return f"{cfg.task} depth={cfg.tree.depth}"
+    t = cfg.tree
+    if not t.depth:
+        return f"{cfg.task} depth=0"
+    return f"{cfg.task} depth={t.depth} {t.variant} K={','.join(map(str, t.shape_branching()))}"
 
 
 def learning_curve(run_dir: pathlib.Path | str, x: str = "steps", mode: str = "mean"
@@ -108,7 +111,7 @@ def _save(fig: Any, out: pathlib.Path) -> None:
 
 
 def plot_runs(run_dirs: Sequence[pathlib.Path | str], out: pathlib.Path | str, x: str = "steps",
-              mode: str = "mean") -> pathlib.Path:
+              mode: str = "mean", title: str = "learning curves") -> pathlib.Path:
     """Learning curves of ``run_dirs`` (eval return vs env steps or wall-clock time) into ``out``."""
     if x not in X_AXES:
         raise EvalError(f"--x {x!r}: expected one of {', '.join(X_AXES)}")
@@ -127,7 +130,7 @@ def plot_runs(run_dirs: Sequence[pathlib.Path | str], out: pathlib.Path | str, x
         ax.fill_between(c["x"], c["low"], c["high"], color=line.get_color(), alpha=0.2, lw=0)
     ax.set_xlabel("env steps per seed" if x == "steps" else "wall-clock time (s)")
     ax.set_ylabel(f"eval return ({'deterministic' if mode == 'mean' else 'stochastic'} policy)")
-    ax.set_title("learning curves")
+    ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
