@@ -10,6 +10,7 @@ the key.
 from __future__ import annotations
 
 import dataclasses
+import math
 import pathlib
 import types
 import typing
@@ -427,7 +428,9 @@ def tree_memory_bytes(cfg: Config) -> int:
     shape = TreeShape(cfg.tree.shape_branching(), max_width=cfg.tree.max_width)
     per_decision = shape.num_leaves * (obs + 3) + shape.num_candidates * (2 * act + 1)
     widest = max(w * b for w, b in zip((1, *shape.widths()), shape.branching, strict=False))
-    data_bytes = sum(x.nbytes for x in jax.tree.leaves(task.reset(jax.random.key(0)).data))
+    # shapes only: tracing the reset costs no physics (an eager reset of cheetah settles 200 steps)
+    data = jax.eval_shape(task.reset, jax.random.key(0)).data
+    data_bytes = sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(data))
     stored = 4 * per_decision * cfg.batch_size
     expanding = widest * data_bytes * cfg.env.num_envs
     return (stored + expanding) * cfg.train.num_seeds
