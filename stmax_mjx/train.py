@@ -14,6 +14,7 @@ A run directory holds:
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import pathlib
 import shutil
@@ -63,18 +64,20 @@ class Trainer:
         self.iteration = jax.jit(jax.vmap(self.ppo.iteration), donate_argnums=donate)
         self._evaluate = jax.jit(jax.vmap(self.ppo.evaluate))
 
-    def evaluate(self, ts: TrainState, iteration: int) -> dict[str, np.ndarray]:
-        """``{mode: returns (seeds, eval.num_envs)}`` for the modes ``mean`` and ``sample``."""
-        out = self._evaluate(ts, eval_keys(self.cfg, iteration))
+    def evaluate(self, ts: TrainState, keys: jax.Array) -> dict[str, np.ndarray]:
+        """``{mode: returns (seeds, eval.num_envs)}`` for the modes ``mean`` and ``sample``;
+        ``keys``: one per seed, `eval_keys` of the run's config."""
+        out = self._evaluate(ts, keys)
         return {m: np.asarray(out[m]) for m in EVAL_MODES}
 
     @classmethod
     def for_config(cls, cfg: config.Config) -> Trainer:
         """One `Trainer` per config and process: its compiled functions are reused (resuming in
         the same process, evaluation after training, tests)."""
-        if cfg not in _TRAINERS:
-            _TRAINERS[cfg] = cls(cfg)
-        return _TRAINERS[cfg]
+        key = compile_key(cfg)
+        if key not in _TRAINERS:
+            _TRAINERS[key] = cls(key)
+        return _TRAINERS[key]
 
     def template(self) -> TrainState:
         """A state of the right structure (for restoring checkpoints), without computing it."""
@@ -82,6 +85,17 @@ class Trainer:
 
 
 _TRAINERS: dict[config.Config, Trainer] = {}
+
+
+def compile_key(cfg: config.Config) -> config.Config:
+    """``cfg`` with the keys that only the host loop reads (seed, evaluation and checkpoint
+    cadence, and the run length where no schedule depends on it) set to their defaults: configs
+    with the same key share one `Trainer` and its compiled functions. The seed is an argument of
+    the compiled functions (`seed_keys`, `eval_keys` take it from the run's own config)."""
+    host = dataclasses.replace(cfg.train, seed=0, checkpoint_every=1, keep_checkpoints=1)
+    if cfg.ppo.lr_schedule == "constant":
+        host = dataclasses.replace(host, total_env_steps=1)
+    return dataclasses.replace(cfg, train=host, eval=dataclasses.replace(cfg.eval, every=0))
 
 
 def eval_record(returns: np.ndarray, mode: str, iteration: int, env_steps: int,
@@ -229,7 +243,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
                   "sps": steps_per_iter * cfg.train.num_seeds / dt, **metrics}
         log.write(record)
         if cfg.eval.every and (it % cfg.eval.every == 0 or it == n_iter):
-            returns = trainer.evaluate(ts, it)
+            returns = trainer.evaluate(ts, eval_keys(cfg, it))
             for mode, r in returns.items():
                 log.write(eval_record(r, mode, it, env_steps, elapsed))
             last_eval = float(returns["mean"].mean())

@@ -21,7 +21,8 @@ from stmax_mjx import cli, config, evaluate, plot, record, train  # noqa: E402
 
 TINY = ["env.num_envs=8", "env.reset_pool=16", "ppo.num_steps=8", "ppo.num_epochs=2",
         "ppo.num_minibatches=2", "network.policy_hidden=[16]", "network.value_hidden=[16]",
-        "eval.every=0", "train.checkpoint_every=1", "train.total_env_steps=128"]
+        "eval.every=0", "eval.num_envs=2", "train.checkpoint_every=1", "train.total_env_steps=128",
+        "train.num_seeds=2"]  # the compiled sizes of tests/test_train.py's run: one compile for both
 STEPS, W, H = 40, 64, 48
 REC_ARGS = ["--max-steps", str(STEPS), "--width", str(W), "--height", str(H), "--no-progress"]
 
