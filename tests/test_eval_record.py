@@ -13,7 +13,6 @@ import shutil
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported, where this module is first
 
-import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
@@ -104,11 +103,16 @@ def test_recorded_trajectory_is_consistent(recording):
     assert (traj["actions"] >= task.action_low).all() and (traj["actions"] <= task.action_high).all()
     np.testing.assert_allclose(traj["rewards"].sum(), summary["returns"][0], rtol=1e-5)
     np.testing.assert_allclose(traj["returns"], summary["returns"], rtol=1e-6)
-    # the first observation is the task's observation of the recorded initial state
-    state = task.reset(jax.random.key(0))
-    state = state.replace(data=task.data_from(traj["qpos"][0, 0], traj["qvel"][0, 0]))
-    np.testing.assert_allclose(traj["observations"][0, 0], np.asarray(task.observation(state)),
-                               atol=1e-5)
+    # the first observation is dm-control's observation of the recorded initial state
+    from dm_control.rl.control import flatten_observation
+
+    env = task.dm_control_env(seed=0)
+    env.reset()
+    with env.physics.reset_context():
+        env.physics.data.qpos[:] = traj["qpos"][0, 0]
+        env.physics.data.qvel[:] = traj["qvel"][0, 0]
+    dm_obs = flatten_observation(env.task.get_observation(env.physics))["observations"]
+    np.testing.assert_allclose(traj["observations"][0, 0], dm_obs, atol=1e-5)
     assert summary["task"] == "cartpole-balance" and summary["iteration"] == 2
     assert summary["settings"]["width"] == W and summary["settings"]["fps"] == 60
 
