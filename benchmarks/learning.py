@@ -47,9 +47,12 @@ def curve(run_dir: pathlib.Path, mode: str = "mean") -> dict[str, list[float]]:
 
 
 def at_budget(c: dict[str, list[float]], steps: int) -> tuple[float, float] | None:
-    """(mean, std) of the last evaluation at or before ``steps`` env steps."""
+    """(mean, std) of the last evaluation at or before ``steps`` env steps; None where the run
+    has no evaluation that early or ended before ``steps``."""
     idx = [i for i, s in enumerate(c["env_steps"]) if s <= steps]
-    return (c["mean"][idx[-1]], c["std"][idx[-1]]) if idx else None
+    if not idx or c["env_steps"][-1] < steps:
+        return None
+    return c["mean"][idx[-1]], c["std"][idx[-1]]
 
 
 def run_name(cfg: config.Config) -> str:
