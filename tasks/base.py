@@ -227,7 +227,7 @@ class Task:
         dummy = self._obs_dict(self._data0, self.default_aux())
         self.observation_spec = {k: int(np.size(v)) for k, v in dummy.items()}
         self.obs_size = int(sum(self.observation_spec.values()))
-        self._from_arrays = jax.jit(self._state_from_arrays)
+        self._from_arrays = jax.jit(self.state_from_arrays)
 
     # -- to implement per task ------------------------------------------------------------------
 
@@ -354,7 +354,7 @@ class Task:
 
     # -- mirroring dm-control -------------------------------------------------------------------
 
-    def _state_from_arrays(
+    def state_from_arrays(
         self,
         qpos: jax.Array,
         qvel: jax.Array,
@@ -365,6 +365,8 @@ class Task:
         aux: dict[str, jax.Array],
         step: jax.Array,
     ) -> State:
+        """The state at these physics arrays (``dm_control_arrays``), fully forwarded; traceable
+        (``state_from_dm_control`` is its jitted use on a dm-control physics)."""
         d = self._data0.replace(
             qpos=qpos, qvel=qvel, ctrl=ctrl, act=act, time=time, qacc_warmstart=qacc_warmstart
         )
@@ -387,9 +389,14 @@ class Task:
         physics, and runs a full ``mjx.forward``: the result equals dm-control's physics after
         ``mj_forward``. ``reward``/``obs`` are filled in; ``step`` is the agent step count.
         """
+        return self._from_arrays(*self.dm_control_arrays(physics, step))
+
+    def dm_control_arrays(self, physics: Any, step: int = 0) -> tuple[Any, ...]:
+        """The arguments of ``state_from_arrays`` read off a dm-control ``physics``: qpos, qvel,
+        ctrl, act, time, the solver warm start, the task's aux and the agent step count."""
         d = physics.data
         f32 = self._data0.qpos.dtype
-        return self._from_arrays(
+        return (
             jnp.asarray(d.qpos, f32),
             jnp.asarray(d.qvel, f32),
             jnp.asarray(d.ctrl, f32),

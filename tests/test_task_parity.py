@@ -7,8 +7,7 @@
 2. Divergence: from the same visited states both step ``DIVERGENCE_STEPS`` agent steps with the same
    actions; the divergence of the MJX observation from the one dm-control's ``env.step`` returns
    stays within the task's measured ``divergence_tolerance``.
-3. Initial states: mean (within 5 standard errors) and interquartile range of every reset
-   observation entry match dm-control's ``initialize_episode``.
+(Initial states: tests/test_task_initial_states.py.)
 """
 
 from __future__ import annotations
@@ -28,7 +27,6 @@ RTOL, ATOL = 1e-4, 1e-5
 N_STEPS = 120        # random-action steps of each dm-control episode
 CHECK_EVERY = 4      # compare reward/observation at every 4th visited state
 DIVERGE_AT = (20, 60, 100)
-N_RESETS = 512
 
 
 def _dm_obs(env) -> tuple[np.ndarray, float]:
@@ -38,16 +36,20 @@ def _dm_obs(env) -> tuple[np.ndarray, float]:
 
 
 @functools.cache
-def _rollout_fn(name: str):
+def _check_fn(name: str):
+    """``f(dm-control physics arrays, actions) -> (state, observations after each action)``: the
+    state mirroring the physics and a rollout from it, in one compiled function per task."""
     task = tasks.load(name)
 
-    def rollout(state, actions):
+    def check(arrays, actions):
+        state = task.state_from_arrays(*arrays)
+
         def body(s, a):
             s = task.step(s, a)
             return s, s.obs
-        return jax.lax.scan(body, state, actions)[1]
+        return state, jax.lax.scan(body, state, actions)[1]
 
-    return jax.jit(rollout)
+    return jax.jit(check)
 
 
 @pytest.mark.parametrize("name", tasks.names())
@@ -57,14 +59,16 @@ def test_reward_observation_and_divergence(name):
     env.reset()
     rng = np.random.default_rng(0)
     lo, hi = task.action_low, task.action_high
-    actions = rng.uniform(lo, hi, size=(N_STEPS + DIVERGENCE_STEPS, task.action_size))
+    # DIVERGENCE_STEPS extra rows: every check rolls out that many actions (one compiled shape)
+    actions = rng.uniform(lo, hi, size=(N_STEPS + 2 * DIVERGENCE_STEPS, task.action_size))
     worst_rel = 0.0
     divergence = {}
     pending = {}
     for t in range(N_STEPS + DIVERGENCE_STEPS):
         if t % CHECK_EVERY == 0 or t in DIVERGE_AT:
             obs, rew = _dm_obs(env)
-            state = task.state_from_dm_control(env.physics, step=t)
+            acts = jnp.asarray(actions[t:t + DIVERGENCE_STEPS], jnp.float32)
+            state, rollout = _check_fn(name)(task.dm_control_arrays(env.physics, step=t), acts)
             np.testing.assert_allclose(np.asarray(state.obs), obs, rtol=RTOL, atol=ATOL,
                                        err_msg=f"{name}: observation at step {t}")
             np.testing.assert_allclose(float(state.reward), rew, rtol=RTOL, atol=ATOL,
@@ -73,8 +77,7 @@ def test_reward_observation_and_divergence(name):
             rel = np.abs(np.asarray(state.obs) - obs) / (1 + np.abs(obs))
             worst_rel = max(worst_rel, float(np.max(rel)))
             if t in DIVERGE_AT:
-                acts = jnp.asarray(actions[t:t + DIVERGENCE_STEPS], jnp.float32)
-                pending[t] = _rollout_fn(name)(state, acts)
+                pending[t] = rollout
         if t - DIVERGENCE_STEPS + 1 in pending:
             start = t - DIVERGENCE_STEPS + 1
             # dm-control's own step observation: acceleration-stage sensors (touch) come from the
@@ -90,21 +93,3 @@ def test_reward_observation_and_divergence(name):
     print(f"{name}: obs rel err {worst_rel:.2e}, {DIVERGENCE_STEPS}-step divergence {worst:.2e}")
     assert worst <= task.divergence_tolerance, (
         f"{name}: {DIVERGENCE_STEPS}-step divergence {divergence} exceeds {task.divergence_tolerance}")
-
-
-@pytest.mark.parametrize("name", tasks.names())
-def test_initial_state_distribution(name):
-    task = tasks.load(name)
-    env = task.dm_control_env(seed=2)
-    dm = np.stack([flatten_observation(env.reset().observation)["observations"] for _ in range(N_RESETS)])
-    keys = jax.random.split(jax.random.key(3), N_RESETS)
-    ours = np.asarray(jax.jit(jax.vmap(task.reset))(keys).obs, np.float64)
-    assert ours.shape == dm.shape
-    se = np.sqrt((dm.var(0) + ours.var(0)) / N_RESETS)
-    np.testing.assert_array_less(np.abs(ours.mean(0) - dm.mean(0)), 5 * se + 1e-4,
-                                 err_msg=f"{name}: mean of the initial observation")
-    # Spread: interquartile ranges (robust to the heavy tails of e.g. contact forces at reset).
-    iqr = lambda x: np.subtract(*np.percentile(x, [75, 25], axis=0))  # noqa: E731
-    spread = iqr(dm) > 1e-3
-    ratio = iqr(ours)[spread] / iqr(dm)[spread]
-    assert np.all((ratio > 0.8) & (ratio < 1.25)), f"{name}: interquartile-range ratio {ratio}"

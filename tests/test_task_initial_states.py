@@ -1,0 +1,31 @@
+"""Every task's initial states against dm-control's: mean (within 5 standard errors) and
+interquartile range of every reset observation entry match dm-control's ``initialize_episode``."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+from dm_control.rl.control import flatten_observation
+
+import tasks
+
+N_RESETS = 512
+
+
+@pytest.mark.parametrize("name", tasks.names())
+def test_initial_state_distribution(name):
+    task = tasks.load(name)
+    env = task.dm_control_env(seed=2)
+    dm = np.stack([flatten_observation(env.reset().observation)["observations"] for _ in range(N_RESETS)])
+    keys = jax.random.split(jax.random.key(3), N_RESETS)
+    ours = np.asarray(jax.jit(jax.vmap(task.reset))(keys).obs, np.float64)
+    assert ours.shape == dm.shape
+    se = np.sqrt((dm.var(0) + ours.var(0)) / N_RESETS)
+    np.testing.assert_array_less(np.abs(ours.mean(0) - dm.mean(0)), 5 * se + 1e-4,
+                                 err_msg=f"{name}: mean of the initial observation")
+    # Spread: interquartile ranges (robust to the heavy tails of e.g. contact forces at reset).
+    iqr = lambda x: np.subtract(*np.percentile(x, [75, 25], axis=0))  # noqa: E731
+    spread = iqr(dm) > 1e-3
+    ratio = iqr(ours)[spread] / iqr(dm)[spread]
+    assert np.all((ratio > 0.8) & (ratio < 1.25)), f"{name}: interquartile-range ratio {ratio}"
