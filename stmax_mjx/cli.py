@@ -7,9 +7,25 @@ import json
 import os
 import sys
 
-# Headless offscreen rendering (`stmax record`): MuJoCo reads MUJOCO_GL once, when it is first
-# imported, so it is set here, before anything imports mujoco (see docs/evaluation.md).
-os.environ.setdefault("MUJOCO_GL", "egl")
+
+def _default_headless_gl() -> None:
+    """Headless offscreen rendering (`stmax record`): MuJoCo reads MUJOCO_GL once, when it is first
+    imported, so it is chosen here, before anything imports mujoco (see docs/evaluation.md): egl
+    where libEGL loads. Where it does not (e.g. a GPU server without the EGL packages), MUJOCO_GL=egl
+    would make `import mujoco` itself fail, so it stays unset: training and evaluation need no
+    OpenGL, and `stmax record` then says which backend is missing."""
+    if "MUJOCO_GL" in os.environ:
+        return
+    import ctypes
+
+    try:
+        ctypes.CDLL("libEGL.so.1")
+    except OSError:
+        return
+    os.environ["MUJOCO_GL"] = "egl"
+
+
+_default_headless_gl()
 
 
 def _cmd_tasks(args: argparse.Namespace) -> int:

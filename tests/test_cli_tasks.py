@@ -32,3 +32,23 @@ def test_tasks_table(capsys):
         assert [int(fields[1]), int(fields[2])] == [d["obs_size"], d["action_size"]]
         assert float(fields[3]) == pytest.approx(d["control_timestep"], rel=1e-3)
         assert [int(fields[4]), int(fields[5])] == [d["n_substeps"], d["episode_length"]]
+
+
+def test_headless_gl_default_only_where_egl_loads(monkeypatch):
+    """MUJOCO_GL=egl without libEGL would break `import mujoco` itself (seen on a GPU server)."""
+    import ctypes
+    import os
+
+    def missing(name, *args, **kwargs):
+        raise OSError(f"{name}: cannot open shared object file")
+
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    monkeypatch.setattr(ctypes, "CDLL", missing)
+    cli._default_headless_gl()
+    assert "MUJOCO_GL" not in os.environ
+    monkeypatch.setattr(ctypes, "CDLL", lambda name, *args, **kwargs: object())
+    cli._default_headless_gl()
+    assert os.environ["MUJOCO_GL"] == "egl"
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")  # a user's choice is kept
+    cli._default_headless_gl()
+    assert os.environ["MUJOCO_GL"] == "osmesa"
