@@ -133,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         if not dirs:
             p.error(f"no run directories in {out}")
         results = [result(d, budgets) for d in dirs]
+        (out / "learning.json").write_text(json.dumps(results, indent=2))
     else:
         if not args.tasks:
             p.error("name at least one task (or pass --report)")
@@ -156,8 +157,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"{cfg.num_iterations * cfg.batch_size} env steps -> {run_dir}", file=sys.stderr)
                 train.train(cfg, run_dir, force=True, progress=True)
             results.append(result(run_dir, budgets))
-            (out / "learning.json").write_text(json.dumps(results, indent=2))
-    (out / "learning.json").write_text(json.dumps(results, indent=2))
+            (out / "learning.json").write_text(json.dumps(results, indent=2))  # after every run
     print_table(results, budgets)
     for path in plots(results, out):
         print(f"[learning] wrote {path}", file=sys.stderr)
