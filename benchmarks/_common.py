@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import datetime
 import json
+import os
 import pathlib
 import platform
 import re
 import shlex
+import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import jax
@@ -168,3 +171,43 @@ def finish(payload: dict[str, Any], columns: Sequence[tuple[str, str, str]], out
     print(f"\nwrote {out}")
     return 1 if errors else 0
 
+
+
+class Precompiler:
+    """Compile ahead of use in child processes, ``workers`` at a time, into JAX's persistent
+    compilation cache (`stmax_mjx.train.enable_compile_cache`).
+
+    Each command is a child process that compiles one job's functions without running them and
+    prints a JSON object as its last line of stdout (compile seconds). The jobs start in order, so
+    the parent can go through them in the same order: `wait(i)` blocks until job ``i``'s child has
+    finished, and the parent's own compile of that job then loads it from the cache, while the
+    children of later jobs go on compiling. Compiling is mostly CPU work (XLA; a little GPU
+    autotuning), so it overlaps with the parent's device work; the children do not preallocate
+    device memory.
+    """
+
+    def __init__(self, commands: Sequence[Sequence[str]], workers: int):
+        self._env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+        self._pool = ThreadPoolExecutor(max(1, workers))
+        self._futures = [self._pool.submit(self._run, list(c)) for c in commands]
+
+    def _run(self, command: list[str]) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        p = subprocess.run(command, capture_output=True, text=True, env=self._env)
+        wall = time.perf_counter() - t0
+        lines = p.stdout.strip().splitlines()
+        if p.returncode == 0 and lines:
+            try:
+                return {**json.loads(lines[-1]), "precompile_wall_s": wall}
+            except json.JSONDecodeError:
+                pass
+        tail = "\n".join(p.stderr.strip().splitlines()[-5:])
+        return {"error": f"precompile exited {p.returncode}: {tail}", "precompile_wall_s": wall}
+
+    def wait(self, i: int) -> dict[str, Any]:
+        """Job ``i``'s result: its child's JSON (plus ``precompile_wall_s``), or ``{"error": ...}``
+        (the parent then simply compiles it itself)."""
+        return self._futures[i].result()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)

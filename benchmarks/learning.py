@@ -3,6 +3,7 @@
     python benchmarks/learning.py cartpole-swingup walker-walk --depths 0 --seeds 5 --out DIR
     python benchmarks/learning.py cartpole-swingup --depths 1,2 --set tree.variant=E --out DIR
     python benchmarks/learning.py --report --out DIR          # table and plots of what DIR holds
+    python benchmarks/learning.py cartpole-swingup --depths 0,1,2,3 --compile-cache /tmp/jc --precompile 4
 
 Each (task, depth) is one `stmax train` run with ``--seeds N`` vmapped seeds (the task's config with
 its GPU-sized top level unless ``--preset`` says otherwise, ``tree.depth`` set, plus ``--set``
@@ -16,6 +17,13 @@ Results of each run are on disk as they come (``metrics.jsonl`` per iteration), 
 benchmark keeps what it measured: ``--report`` trains nothing and tabulates every run directory in
 ``DIR``, a run cut short included (marked ``partial``). A run directory that already holds a complete
 run is reused, not retrained (``--force`` retrains).
+
+Compilation (tens of seconds per run, more with a tree) can be taken off the runs' wall-clock:
+``--compile-cache DIR`` keeps compiled functions in JAX's persistent compilation cache, and
+``--precompile N`` compiles the runs ahead in N child processes (CPU work) while the runs train one
+after another on the device; each run then loads its functions from the cache (tracing still runs).
+The children's compile seconds are kept in ``<run>/compile.json`` and in the table; the runs'
+wall-clock then counts tracing and cache loads, not compilation.
 """
 
 from __future__ import annotations
@@ -28,6 +36,9 @@ import sys
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+from _common import Precompiler  # noqa: E402
 
 from stmax_mjx import config, train  # noqa: E402
 from stmax_mjx.tree import TreeShape  # noqa: E402
@@ -87,7 +98,9 @@ def result(run_dir: pathlib.Path, budgets: list[int]) -> dict:
     path = run_dir / "summary.json"
     summary = json.loads(path.read_text()) if path.is_file() else partial_summary(run_dir, cfg)
     c = curve(run_dir)
-    return {"task": cfg.task, "depth": cfg.tree.depth, "variant": cfg.tree.variant if cfg.tree.depth else "",
+    compiled = run_dir / "compile.json"
+    return {"compile": json.loads(compiled.read_text()) if compiled.is_file() else None,
+            "task": cfg.task, "depth": cfg.tree.depth, "variant": cfg.tree.variant if cfg.tree.depth else "",
             "branching": list(cfg.tree.shape_branching()), "seeds": cfg.train.num_seeds,
             "task_steps_per_decision": task_steps_per_decision(cfg), "run": run_dir.name,
             "summary": summary, "curve": c, "curve_sample": curve(run_dir, "sample"),
@@ -121,7 +134,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--force", action="store_true", help="retrain runs that already exist")
     p.add_argument("--report", action="store_true",
                    help="train nothing: table and plots of the run directories in --out")
+    p.add_argument("--compile-cache", metavar="DIR", help="JAX persistent compilation cache directory")
+    p.add_argument("--precompile", type=int, default=0, metavar="N",
+                   help="compile the runs ahead in N child processes (needs --compile-cache)")
+    p.add_argument("--compile-only", action="store_true",
+                   help="with --precompile: fill the cache for the runs, train nothing")
+    p.add_argument("--compile-config", metavar="FILE", help=argparse.SUPPRESS)  # child of --precompile
     args = p.parse_args(argv)
+    if args.precompile and not args.compile_cache:
+        p.error("--precompile needs --compile-cache DIR")
+    if args.compile_only and not args.precompile:
+        p.error("--compile-only needs --precompile N")
+    if args.compile_cache:
+        train.enable_compile_cache(args.compile_cache)
+    if args.compile_config:  # a --precompile child: compile one run's functions, print the seconds
+        cfg = config.from_dict(config.read_yaml(args.compile_config))
+        print(json.dumps({"compile_s": train.Trainer.for_config(cfg).compile()}))
+        return 0
     out = pathlib.Path(args.out)
     budgets = [int(float(b)) for b in args.budgets.split(",") if b]
     if args.report:
@@ -147,27 +176,54 @@ def main(argv: list[str] | None = None) -> int:
         except (ValueError, config.ConfigError) as e:  # every config is checked before any training
             p.error(str(e))
         out.mkdir(parents=True, exist_ok=True)
+        runs = [(cfg, out / run_name(cfg)) for cfg in cfgs]
+        todo = [i for i, (_, d) in enumerate(runs) if args.force or not (d / "summary.json").is_file()]
+        pre = precompiler([runs[i][0] for i in todo], args) if args.precompile else None
+        if args.compile_only:
+            for j, i in enumerate(todo):
+                print(f"[learning] precompiled {runs[i][1].name}: {pre.wait(j)}", file=sys.stderr)
+            return 0
         results = []
-        for cfg in cfgs:
-            run_dir = out / run_name(cfg)
-            if (run_dir / "summary.json").is_file() and not args.force:
-                print(f"[learning] reusing {run_dir}", file=sys.stderr)
-            else:
-                print(f"[learning] {cfg.task} depth {cfg.tree.depth}: {args.seeds} seeds x "
-                      f"{cfg.num_iterations * cfg.batch_size} env steps -> {run_dir}", file=sys.stderr)
-                train.train(cfg, run_dir, force=True, progress=True)
-            results.append(result(run_dir, budgets))
-            (out / "learning.json").write_text(json.dumps(results, indent=2))  # after every run
+        try:
+            for i, (cfg, run_dir) in enumerate(runs):
+                if i not in todo:
+                    print(f"[learning] reusing {run_dir}", file=sys.stderr)
+                else:
+                    compiled = pre.wait(todo.index(i)) if pre else None
+                    if compiled:
+                        print(f"[learning] precompiled {run_dir.name}: {compiled}", file=sys.stderr)
+                    print(f"[learning] {cfg.task} depth {cfg.tree.depth}: {args.seeds} seeds x "
+                          f"{cfg.num_iterations * cfg.batch_size} env steps -> {run_dir}", file=sys.stderr)
+                    train.train(cfg, run_dir, force=True, progress=True)
+                    if compiled and "error" not in compiled:
+                        (run_dir / "compile.json").write_text(json.dumps(compiled, indent=2))
+                results.append(result(run_dir, budgets))
+                (out / "learning.json").write_text(json.dumps(results, indent=2))  # after every run
+        finally:
+            if pre:
+                pre.close()
     print_table(results, budgets)
     for path in plots(results, out):
         print(f"[learning] wrote {path}", file=sys.stderr)
     return 0
 
 
+def precompiler(cfgs: list[config.Config], args: argparse.Namespace) -> Precompiler:
+    """Children of this script that compile ``cfgs`` (one each) into ``--compile-cache``."""
+    cache = pathlib.Path(args.compile_cache)
+    commands = []
+    for cfg in cfgs:
+        path = cache / f"learning-{run_name(cfg)}.yaml"
+        path.write_text(config.dump(cfg))
+        commands.append([sys.executable, __file__, "--compile-config", str(path),
+                         "--compile-cache", str(cache)])
+    return Precompiler(commands, args.precompile)
+
+
 def print_table(results: list[dict], budgets: list[int]) -> None:
     head = ["task", "depth", "variant", "seeds", "env steps", "final return",
             *[f"@{b / 1e6:g}M" for b in budgets], "task steps / decision", "steps/s", "wall s",
-            "peak MiB", "device"]
+            "compile s", "peak MiB", "device"]
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for r in results:
@@ -179,8 +235,10 @@ def print_table(results: list[dict], budgets: list[int]) -> None:
             v = r["budgets"][str(b)]
             cells.append(f"{v[0]:.1f} ± {v[1]:.1f}" if v else "-")
         mem = s.get("peak_device_bytes")
+        comp = (r.get("compile") or {}).get("compile_s")
         cells += [str(r["task_steps_per_decision"]),
                   f"{s['steps_per_s']:.3g}" if s.get("steps_per_s") else "-", f"{s['wall_time_s']:.0f}",
+                  f"{sum(comp.values()):.0f}" if comp else "-",
                   f"{mem / 2**20:.0f}" if mem else "-", s.get("device", "?")]
         print("| " + " | ".join(cells) + " |")
 

@@ -10,8 +10,12 @@ it) it measures, side by side in one run:
   (level ``l`` steps ``E x width_{l-1} x b_l`` states, copied from the previous level and, where the
   tree prunes, cut to ``E x max_width``), random controls, no observation, reward, network or
   pruning. Tree edges are ``E x TreeShape.edges``; ``ratio = time(bare) / time(tree)`` is the
-  fraction of the physical limit the expansion reaches (target >= 0.8). The timed runs of both
-  alternate and the best of each is reported; compilation is timed separately.
+  fraction of the physical limit the expansion reaches (target >= 0.8). Two more variants split
+  the difference: **task step**, the same levels as plain batched ``task.step`` (physics plus
+  observation, reward and termination; no network, no tree), and **vmapped step**, the expansion
+  with ``flat_step=False`` (the per-root step vmapped over envs instead of one call on the
+  flattened batch). The timed runs of all four alternate and the best of each is reported;
+  compilation is timed separately.
 * **training**: ``jit(ppo.iteration)`` with that tree (collect ``T = ppo.num_steps`` decisions of E
   envs, then the PPO epochs): agent decisions per second ``E x T / time``, and, for reference, the
   same for depth 0 (plain PPO) once per task. ``--no-train`` skips it.
@@ -19,6 +23,10 @@ it) it measures, side by side in one run:
   ``Compiled.memory_analysis``; available on every backend) and, where JAX exposes
   ``memory_stats`` (GPU), the device's peak bytes in use so far (a running maximum over the run,
   so rows come smallest first).
+
+``--compile-cache DIR --precompile N`` compiles the rows in N child processes while the parent
+times earlier rows (the parent then loads each row from the cache; the compile seconds reported
+are the children's); ``--compile-only`` fills the cache and times nothing.
 
 The run config is the task's (``configs/``, preset ``gpu`` on an accelerator, else ``cpu``) with
 ``env.num_envs = --envs`` and the tree keys set per row; ``--set`` adds overrides (e.g. fewer
@@ -32,6 +40,8 @@ epochs on CPU). A table goes to stdout, JSON to ``--out`` after every row.
 from __future__ import annotations
 
 import argparse
+import functools
+import json
 import pathlib
 import sys
 import time
@@ -45,6 +55,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from _common import (  # noqa: E402
     RESULTS,
+    Precompiler,
     _actions,
     device_slug,
     header,
@@ -58,7 +69,7 @@ from _common import (  # noqa: E402
 import tasks  # noqa: E402
 from stmax_mjx import config  # noqa: E402
 from stmax_mjx.ppo import PPO  # noqa: E402
-from stmax_mjx.train import device_peak_bytes  # noqa: E402
+from stmax_mjx.train import device_peak_bytes, enable_compile_cache  # noqa: E402
 from stmax_mjx.tree import TreeShape  # noqa: E402
 from tasks.base import mjx  # noqa: E402
 
@@ -74,8 +85,11 @@ COLUMNS = (
     ("envs", "E", "d"),
     ("edges", "edges/decision", "d"),
     ("tree_eps", "tree edges/s", ",.0f"),
+    ("task_eps", "task step edges/s", ",.0f"),
     ("mjx_eps", "bare mjx edges/s", ",.0f"),
     ("ratio", "ratio", ".3f"),
+    ("nested_ratio", "ratio, vmapped step", ".3f"),
+    ("task_ratio", "task step ratio", ".3f"),
     ("train_dps", "train decisions/s", ",.0f"),
     ("expand_bytes", "expand MiB", ".2f"),
     ("iteration_bytes", "iteration MiB", ".1f"),
@@ -110,27 +124,46 @@ def _time(compiled: dict[str, Any], args: dict[str, tuple], repeats: int) -> dic
     return best
 
 
+def _levels(shape: TreeShape, step, states, key, num_actions, n_envs: int):
+    """The tree's levels without the tree: copy every node ``b_l`` times, ``step`` the whole batch
+    under random controls, keep the first ``max_width`` nodes of every env where the tree prunes."""
+    width = 1
+    for level, b in enumerate(shape.branching):
+        states = jax.tree.map(lambda x, b=b: jnp.repeat(x, b, axis=0), states)
+        n = n_envs * width * b
+        states = step(states, num_actions(jax.random.fold_in(key, level), n))
+        width = shape.widths()[level]
+        if width * n_envs < n:
+            states = jax.tree.map(lambda x, m=n // n_envs, w=width: x.reshape((n_envs, m) + x.shape[1:])
+                                  [:, :w].reshape((n_envs * w,) + x.shape[1:]), states)
+    return states
+
+
 def bare_physics(task: tasks.Task, shape: TreeShape):
     """``f(root data (E,), key)``: the tree's levels as plain batched ``mjx.step`` (see the module
     docstring)."""
     model = task.model
     physics = jax.vmap(lambda d: mjx.step(model, d))
 
+    def step(d, ctrl):
+        d = d.replace(ctrl=ctrl.astype(d.ctrl.dtype))
+        return jax.lax.scan(lambda x, _: (physics(x), None), d, length=task.n_substeps)[0]
+
     def run(data, key):
-        E = data.qpos.shape[0]
-        width = 1
-        d = data
-        for level, b in enumerate(shape.branching):
-            d = jax.tree.map(lambda x, b=b: jnp.repeat(x, b, axis=0), d)
-            n = E * width * b
-            ctrl = _actions(task, jax.random.fold_in(key, level), n).astype(d.ctrl.dtype)
-            d = d.replace(ctrl=ctrl)
-            d = jax.lax.scan(lambda x, _: (physics(x), None), d, length=task.n_substeps)[0]
-            width = shape.widths()[level]
-            if width * E < n:  # pruned: keep the first max_width nodes of every env
-                d = jax.tree.map(lambda x, m=n // E, w=width: x.reshape((E, m) + x.shape[1:])[:, :w]
-                                 .reshape((E * w,) + x.shape[1:]), d)
+        d = _levels(shape, step, data, key, lambda k, n: _actions(task, k, n), data.qpos.shape[0])
         return d.qpos.sum()
+
+    return jax.jit(run)
+
+
+def task_levels(task: tasks.Task, shape: TreeShape):
+    """``f(root states (E,), key)``: the tree's levels as plain batched ``task.step`` (physics plus
+    the task layer: observation, reward, termination), random actions, no network or tree."""
+    step = jax.vmap(task.step)
+
+    def run(states, key):
+        s = _levels(shape, step, states, key, lambda k, n: _actions(task, k, n), states.obs.shape[0])
+        return s.obs.sum() + s.reward.sum() + s.done.sum()  # keep every output live
 
     return jax.jit(run)
 
@@ -142,46 +175,75 @@ def _config(name: str, envs: int, overrides: list[str], tree: dict[str, Any]) ->
     return config.load(name, overrides=items, preset=preset)
 
 
-def _train_row(ppo: PPO, ts, repeats: int) -> dict[str, Any]:
-    step = jax.jit(ppo.iteration)
-    compiled, compile_s, nbytes = _compile(step, (ts,))
-    best = _time({"it": compiled}, {"it": (ts,)}, repeats)["it"]
-    decisions = ppo.cfg.env.num_envs * ppo.cfg.ppo.num_steps
-    return {"train_dps": decisions / best, "train_best_s": best, "train_compile_s": compile_s,
-            "iteration_bytes": nbytes, "num_steps": ppo.cfg.ppo.num_steps,
-            "num_epochs": ppo.cfg.ppo.num_epochs, "num_minibatches": ppo.cfg.ppo.num_minibatches}
-
-
-def bench_row(name: str, branching: tuple[int, ...], max_width: int, envs: int, repeats: int,
-              overrides: list[str], train: bool) -> dict[str, Any]:
+def row_functions(name: str, branching: tuple[int, ...], max_width: int, envs: int,
+                  overrides: list[str], train: bool, concrete: bool = True
+                  ) -> tuple[dict[str, Any], PPO, dict[str, tuple[Any, tuple]]]:
+    """(row description, PPO, ``{label: (jitted function, args)}``) of one row; ``concrete=False``
+    gives abstract arguments (for compiling only)."""
     depth = len(branching)
     tree = {"depth": depth, "max_width": max_width,
             "branching": "[" + ",".join(map(str, branching)) + "]"} if depth else {"depth": 0}
     cfg = _config(name, envs, overrides, tree)
     ppo = PPO(cfg)
-    ts = jax.block_until_ready(jax.jit(ppo.init)(jax.random.key(0)))
+    init = jax.jit(ppo.init)
+    key0 = jax.random.key(0)
+    ts = jax.block_until_ready(init(key0)) if concrete else jax.eval_shape(init, key0)
     task = ppo.task
     row: dict[str, Any] = {"task": name, "depth": depth, "branching": list(branching),
                            "max_width": max_width, "envs": envs, "n_substeps": task.n_substeps,
                            "behaviour": cfg.tree.behaviour, "leaf": cfg.tree.leaf}
+    fns: dict[str, tuple[Any, tuple]] = {}
     if depth:
         shape = ppo.shape
         row.update(edges=shape.edges, widths=list(shape.widths()), leaves=shape.num_leaves,
                    physics_steps_per_decision=(shape.edges + 1) * task.n_substeps)
         states, key = ts.env.env, jax.random.key(1)
-        expand = jax.jit(ppo.expand_trees)
-        bare = bare_physics(task, shape)
-        args = {"tree": (ts.params, ts.obs_stats, states, key), "mjx": (states.data, key)}
-        c_tree, s_tree, b_tree = _compile(expand, args["tree"])
-        c_mjx, s_mjx, b_mjx = _compile(bare, args["mjx"])
-        best = _time({"tree": c_tree, "mjx": c_mjx}, args, repeats)
-        edges = envs * shape.edges
-        row.update(tree_eps=edges / best["tree"], mjx_eps=edges / best["mjx"],
-                   ratio=best["mjx"] / best["tree"], tree_best_s=best["tree"],
-                   mjx_best_s=best["mjx"], expand_compile_s=s_tree, mjx_compile_s=s_mjx,
-                   expand_bytes=b_tree, mjx_bytes=b_mjx)
+        fns["tree"] = (jax.jit(ppo.expand_trees), (ts.params, ts.obs_stats, states, key))
+        fns["nested"] = (jax.jit(functools.partial(ppo.expand_trees, flat_step=False)), fns["tree"][1])
+        fns["task"] = (task_levels(task, shape), (states, key))
+        fns["mjx"] = (bare_physics(task, shape), (states.data, key))
     if train:
-        row.update(_train_row(ppo, ts, repeats))
+        fns["it"] = (jax.jit(ppo.iteration), (ts,))
+    return row, ppo, fns
+
+
+def compile_row(*row_args) -> dict[str, Any]:
+    """Compile one row's functions (nothing runs): seconds and XLA memory estimate of each."""
+    _, _, fns = row_functions(*row_args, concrete=False)
+    out: dict[str, Any] = {"compile_s": {}, "bytes": {}}
+    for label, (fn, args) in fns.items():
+        _, out["compile_s"][label], out["bytes"][label] = _compile(fn, args)
+    return out
+
+
+def bench_row(name: str, branching: tuple[int, ...], max_width: int, envs: int, repeats: int,
+              overrides: list[str], train: bool, precompiled: dict[str, Any] | None = None
+              ) -> dict[str, Any]:
+    row, ppo, fns = row_functions(name, branching, max_width, envs, overrides, train)
+    compiled, seconds, nbytes = {}, {}, {}
+    for label, (fn, args) in fns.items():
+        compiled[label], seconds[label], nbytes[label] = _compile(fn, args)
+    if precompiled and "error" not in precompiled:  # compiled by a child; here it was a cache load
+        row["load_s"] = seconds
+        seconds = {**seconds, **precompiled["compile_s"]}
+    args = {label: a for label, (_, a) in fns.items()}
+    if row["depth"]:
+        best = _time({k: compiled[k] for k in ("tree", "nested", "task", "mjx")}, args, repeats)
+        edges = envs * row["edges"]
+        row.update(tree_eps=edges / best["tree"], task_eps=edges / best["task"],
+                   mjx_eps=edges / best["mjx"], ratio=best["mjx"] / best["tree"],
+                   nested_ratio=best["mjx"] / best["nested"], nested_best_s=best["nested"],
+                   task_ratio=best["mjx"] / best["task"], tree_best_s=best["tree"],
+                   task_best_s=best["task"], mjx_best_s=best["mjx"],
+                   expand_compile_s=seconds["tree"], task_compile_s=seconds["task"],
+                   mjx_compile_s=seconds["mjx"], expand_bytes=nbytes["tree"],
+                   task_bytes=nbytes["task"], mjx_bytes=nbytes["mjx"])
+    if train:
+        best = _time({"it": compiled["it"]}, args, repeats)["it"]
+        decisions = envs * ppo.cfg.ppo.num_steps
+        row.update(train_dps=decisions / best, train_best_s=best, train_compile_s=seconds["it"],
+                   iteration_bytes=nbytes["it"], num_steps=ppo.cfg.ppo.num_steps,
+                   num_epochs=ppo.cfg.ppo.num_epochs, num_minibatches=ppo.cfg.ppo.num_minibatches)
     row["device_peak_bytes"] = device_peak_bytes()
     return row
 
@@ -215,7 +277,18 @@ def main(argv: list[str] | None = None) -> int:
                    help="config overrides for every row, e.g. ppo.num_epochs=2")
     p.add_argument("--out", type=pathlib.Path, default=None,
                    help="JSON file (default: benchmarks/results/tree_throughput-<device>.json)")
+    p.add_argument("--compile-cache", metavar="DIR", help="JAX persistent compilation cache directory")
+    p.add_argument("--precompile", type=int, default=0, metavar="N",
+                   help="compile the rows ahead in N child processes while earlier rows are timed "
+                        "(needs --compile-cache); compile seconds are then the children's")
+    p.add_argument("--compile-only", action="store_true",
+                   help="with --precompile: fill the cache for the rows, time nothing")
+    p.add_argument("--compile-row", type=int, help=argparse.SUPPRESS)  # child of --precompile
     args = p.parse_args(argv)
+    if args.precompile and not args.compile_cache:
+        p.error("--precompile needs --compile-cache DIR")
+    if args.compile_cache:
+        enable_compile_cache(args.compile_cache)
 
     names = parse_names(args.tasks, tasks.names())
     envs = args.envs or (GPU_ENVS if on_accelerator() else CPU_ENVS)
@@ -241,10 +314,28 @@ def main(argv: list[str] | None = None) -> int:
                 seen.add(shape)
                 jobs.append((name, b, w))
 
-    for name, b, w in jobs:
+    if args.compile_row is not None:  # a --precompile child: compile one row, print the seconds
+        name, b, w = jobs[args.compile_row]
+        print(json.dumps(compile_row(name, b, w, envs, args.set, not args.no_train)))
+        return 0
+    pre = None
+    if args.precompile:
+        argv_ = sys.argv[1:] if argv is None else list(argv)
+        argv_ = [a for a in argv_ if a != "--compile-only"]
+        pre = Precompiler([[sys.executable, __file__, *argv_, "--compile-row", str(i)]
+                           for i in range(len(jobs))], args.precompile)
+        if args.compile_only:
+            for i, job in enumerate(jobs):
+                print(f"precompiled {job}: {pre.wait(i)}", flush=True)
+            return 0
+
+    for i, (name, b, w) in enumerate(jobs):
         label = f"{name} branching {list(b)} max_width {w}"
         try:
-            row = bench_row(name, b, w, envs, args.repeats, args.set, not args.no_train)
+            precompiled = pre.wait(i) if pre else None
+            if precompiled and "error" in precompiled:
+                print(f"{label}: {precompiled['error']}", flush=True)
+            row = bench_row(name, b, w, envs, args.repeats, args.set, not args.no_train, precompiled)
         except Exception as e:  # a failing row is recorded and the run goes on
             traceback.print_exc()
             row = {"task": name, "depth": len(b), "branching": list(b), "max_width": w,
@@ -256,12 +347,15 @@ def main(argv: list[str] | None = None) -> int:
             continue
         parts = [label + ":"]
         if "ratio" in row:
-            parts.append(f"tree {row['tree_eps']:,.0f} edges/s, bare mjx {row['mjx_eps']:,.0f}, "
-                         f"ratio {row['ratio']:.3f}")
+            parts.append(f"tree {row['tree_eps']:,.0f} edges/s, task step {row['task_eps']:,.0f}, "
+                         f"bare mjx {row['mjx_eps']:,.0f}, ratio {row['ratio']:.3f} "
+                         f"(vmapped step {row['nested_ratio']:.3f}, task step {row['task_ratio']:.3f})")
         if "train_dps" in row:
             parts.append(f"train {row['train_dps']:,.0f} decisions/s")
         print("  ".join(parts), flush=True)
 
+    if pre:
+        pre.close()
     print()
     print(table([_show(r) for r in payload["rows"] if "error" not in r], COLUMNS))
     errors = [r for r in payload["rows"] if "error" in r]

@@ -22,7 +22,7 @@ import tasks
 from stmax_mjx import networks, softtreemax
 from stmax_mjx.config import Config
 from stmax_mjx.normalize import RunningStats
-from stmax_mjx.tree import Tree, TreeShape, expand
+from stmax_mjx.tree import Tree, TreeShape, expand, flat_batched
 from tasks.batched import BatchedEnv, BatchState
 
 
@@ -181,9 +181,15 @@ class PPO:
         return jnp.exp(log_beta if self.cfg.tree.learn_beta else jax.lax.stop_gradient(log_beta))
 
     def expand_trees(self, params: dict[str, Any], stats: RunningStats, states: tasks.State,
-                     key: jax.Array) -> Tree:
-        """Trees at a batch of root states (E,); leaves (E, ...), raw leaf observations."""
+                     key: jax.Array, flat_step: bool = True) -> Tree:
+        """Trees at a batch of root states (E,); leaves (E, ...), raw leaf observations.
+
+        ``flat_step``: each level's physics is one call on the flattened (E x nodes) batch
+        (`tree.flat_batched`); ``False`` vmaps the per-root step instead (same results, kept for
+        benchmarks/tree_throughput.py to compare)."""
         step = jax.vmap(self.task.step)
+        if flat_step:
+            step = flat_batched(step)
 
         def propose(obs, k, mean=False):
             return self._propose(params, stats, obs, k, mean)

@@ -79,12 +79,37 @@ class Trainer:
             _TRAINERS[key] = cls(key)
         return _TRAINERS[key]
 
+    def compile(self) -> dict[str, float]:
+        """Compile ``init``, ``iteration`` and evaluation ahead of time from abstract shapes
+        (nothing runs); seconds of each. With a persistent compilation cache on
+        (`enable_compile_cache`), a later process training the same config loads them from
+        there instead of compiling."""
+        keys = seed_keys(self.cfg)
+        ts = jax.eval_shape(self.init, keys)
+        seconds = {}
+        for name, fn, args in (("init", self.init, (keys,)), ("iteration", self.iteration, (ts,)),
+                               ("evaluate", self._evaluate, (ts, eval_keys(self.cfg, 0)))):
+            t0 = time.perf_counter()
+            fn.lower(*args).compile()
+            seconds[name] = time.perf_counter() - t0
+        return seconds
+
     def template(self) -> TrainState:
         """A state of the right structure (for restoring checkpoints), without computing it."""
         return jax.eval_shape(self.init, seed_keys(self.cfg))
 
 
 _TRAINERS: dict[config.Config, Trainer] = {}
+
+
+def enable_compile_cache(path: pathlib.Path | str) -> None:
+    """Keep every compiled function in JAX's persistent compilation cache at ``path``: a process
+    that compiles the same function again (same config, shapes, JAX version and device) loads it
+    from there; tracing still runs."""
+    pathlib.Path(path).mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 def compile_key(cfg: config.Config) -> config.Config:

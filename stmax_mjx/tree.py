@@ -125,6 +125,30 @@ ScoreFn = Callable[[jax.Array], jax.Array]
 StepFn = Callable[[State, jax.Array], State]
 
 
+def flat_batched(step: StepFn) -> StepFn:
+    """``step`` over a batch of nodes (N,) that, under ``vmap`` (over envs, over seeds), runs as
+    one call on the flattened batch (envs x N,) instead of as a ``vmap`` of itself: the physics
+    then sees one flat batch of states, as plain batched ``mjx.step`` does, rather than arrays with
+    several batch axes. Same results; no derivatives through it (the tree needs none)."""
+
+    @jax.custom_batching.custom_vmap
+    def flat(states, actions):
+        return step(states, actions)
+
+    @flat.def_vmap
+    def _rule(axis_size, in_batched, states, actions):
+        def merge(x, batched):
+            x = x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape)
+            return x.reshape((axis_size * x.shape[1],) + x.shape[2:])  # explicit: leaves can be empty
+
+        s_batched, a_batched = in_batched
+        out = flat(jax.tree.map(merge, states, s_batched), merge(actions, a_batched))
+        out = jax.tree.map(lambda x: x.reshape((axis_size, x.shape[0] // axis_size) + x.shape[1:]), out)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return flat
+
+
 def _repeat(tree_of_arrays, n: int):
     return jax.tree.map(lambda x: jnp.repeat(x, n, axis=0), tree_of_arrays)
 
