@@ -32,7 +32,7 @@ from dm_control.utils import rewards as dm_rewards
 
 import tasks
 from stmax_mjx import softtreemax
-from stmax_mjx.tree import TreeShape, expand
+from stmax_mjx.tree import TreeShape, expand, flat_batched
 
 pytestmark = pytest.mark.usefixtures("no_cache_writes")  # see tests/conftest.py
 
@@ -405,3 +405,42 @@ def test_behaviour_actions_inside_the_tree(behaviour):
     else:
         np.testing.assert_allclose(second.mean(), 0, atol=4 * np.sqrt(1 / 3 / n))
         np.testing.assert_allclose(second.var(), 1 / 3, rtol=0.1)
+
+
+def test_flat_batched_step_equals_the_vmapped_step_on_one_flat_batch():
+    """Under vmap over roots and seeds, `flat_batched` runs the step once on the flattened batch
+    (the shapes it is traced with say so) and gives the vmapped step's results, unbatched and
+    empty leaves included; so does a pruned tree expanded with it."""
+    seen = []
+
+    def step(states, actions):
+        seen.append(actions.shape)
+        return {"x": states["x"] + actions[:, 0], "c": states["c"] * 2, "e": states["e"]}
+
+    flat = flat_batched(step)
+    n, seeds, roots = 3, 2, 4
+    x = jnp.arange(seeds * roots * n, dtype=jnp.float32).reshape(seeds, roots, n)
+    states = {"x": x, "c": jnp.ones((n,)), "e": jnp.zeros((seeds, roots, n, 0))}
+    actions = jnp.ones((seeds, roots, n, 1))
+    axes = ({"x": 0, "c": None, "e": 0}, 0)
+    inner = {"x": 0, "c": None, "e": 0}
+    want = jax.vmap(jax.vmap(step, in_axes=(inner, 0)), in_axes=axes)(states, actions)
+    seen.clear()
+    got = jax.jit(jax.vmap(jax.vmap(flat, in_axes=(inner, 0)), in_axes=axes))(states, actions)
+    assert seen[-1] == (seeds * roots * n, 1)  # traced last on the flat batch (a vmap: (n, 1))
+    for k in want:
+        np.testing.assert_array_equal(got[k], want[k])
+
+    shape = TreeShape((3, 2, 2), behaviour="gaussian", max_width=4)
+    lo, hi = jnp.array([-1.0]), jnp.array([1.0])
+
+    def trees(step_fn, x0, key):
+        return expand(shape, step_fn, _chain_state(x0), key, _noisy_propose, lambda o: o[:, 0],
+                      GAMMA, lo, hi)
+
+    x0 = jnp.linspace(-0.5, 0.5, 5)
+    keys = jax.random.split(jax.random.key(7), 5)
+    a = jax.jit(jax.vmap(functools.partial(trees, jax.vmap(_chain_step))))(x0, keys)
+    b = jax.jit(jax.vmap(functools.partial(trees, flat_batched(jax.vmap(_chain_step)))))(x0, keys)
+    for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(u, np.float64), np.asarray(v, np.float64), rtol=1e-6)
