@@ -3,7 +3,8 @@
     python benchmarks/learning.py cartpole-swingup walker-walk --depths 0 --seeds 5 --out DIR
     python benchmarks/learning.py cartpole-swingup --depths 1,2 --set tree.variant=E --out DIR
     python benchmarks/learning.py --report --out DIR          # table and plots of what DIR holds
-    python benchmarks/learning.py cartpole-swingup --depths 0,1,2,3 --compile-cache /tmp/jc --precompile 4
+    python benchmarks/learning.py cartpole-swingup --depths 0,1,2,3 --branching 8,2,2 \
+        --compile-cache /tmp/jc --precompile 4
 
 Each (task, depth) is one `stmax train` run with ``--seeds N`` vmapped seeds (the task's config with
 its GPU-sized top level unless ``--preset`` says otherwise, ``tree.depth`` set, plus ``--set``
@@ -125,6 +126,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("tasks", nargs="*")
     p.add_argument("--depths", default="0", help="comma-separated tree depths")
+    p.add_argument("--branching", default="",
+                   help="comma-separated tree widths K,b_2,...; each depth d takes the first d "
+                        "(default: the config's tree.branching)")
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--steps", type=int, help="env steps per seed (default: the task's config)")
     p.add_argument("--budgets", default="", help="comma-separated env-step budgets for the table")
@@ -168,7 +172,12 @@ def main(argv: list[str] | None = None) -> int:
             p.error("name at least one task (or pass --report)")
         try:
             depths = [int(d) for d in args.depths.split(",")]
+            widths = [int(b) for b in args.branching.split(",") if b]
+            if widths and max(depths) > len(widths):
+                raise ValueError(f"--branching {args.branching} has fewer widths than depth {max(depths)}")
             cfgs = [config.load(task, overrides=[f"tree.depth={depth}", f"train.num_seeds={args.seeds}",
+                                                 *([f"tree.branching={widths[:depth]}"]
+                                                   if widths and depth else []),
                                                  *args.set,
                                                  *([f"train.total_env_steps={args.steps}"] if args.steps
                                                    else [])], preset=args.preset)
