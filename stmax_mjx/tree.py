@@ -5,7 +5,8 @@ proposal, then levels ``2..d`` where every frontier node is copied ``branching[l
 takes an action of the behaviour policy (``proposal``: a sample of the proposal at that node;
 ``gaussian``: the parent edge's action plus fixed-sigma noise, clipped to the box; ``uniform``: uniform in
 the box). One edge is one agent step of the task (``task.step``, substeps included). Each level is one
-batched call of ``task.step`` over the whole frontier (and, under ``vmap``, over all envs). Depth and
+batched call of ``task.step`` over the whole frontier (under ``vmap`` over envs, with
+`flat_batched`, one call on the flattened envs x frontier batch). Depth and
 widths are static; no Python loop runs over envs, nodes or samples.
 
 A leaf's partial return is ``R = sum_{t<d} gamma^t r_t`` along its path; ``alive`` says whether the path
