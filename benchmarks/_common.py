@@ -172,7 +172,6 @@ def finish(payload: dict[str, Any], columns: Sequence[tuple[str, str, str]], out
     return 1 if errors else 0
 
 
-
 class Precompiler:
     """Compile ahead of use in child processes, ``workers`` at a time, into JAX's persistent
     compilation cache (`stmax_mjx.train.enable_compile_cache`).

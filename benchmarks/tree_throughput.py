@@ -124,14 +124,14 @@ def _time(compiled: dict[str, Any], args: dict[str, tuple], repeats: int) -> dic
     return best
 
 
-def _levels(shape: TreeShape, step, states, key, num_actions, n_envs: int):
+def _levels(task: tasks.Task, shape: TreeShape, step, states, key, n_envs: int):
     """The tree's levels without the tree: copy every node ``b_l`` times, ``step`` the whole batch
     under random controls, keep the first ``max_width`` nodes of every env where the tree prunes."""
     width = 1
     for level, b in enumerate(shape.branching):
         states = jax.tree.map(lambda x, b=b: jnp.repeat(x, b, axis=0), states)
         n = n_envs * width * b
-        states = step(states, num_actions(jax.random.fold_in(key, level), n))
+        states = step(states, _actions(task, jax.random.fold_in(key, level), n))
         width = shape.widths()[level]
         if width * n_envs < n:
             states = jax.tree.map(lambda x, m=n // n_envs, w=width: x.reshape((n_envs, m) + x.shape[1:])
@@ -150,7 +150,7 @@ def bare_physics(task: tasks.Task, shape: TreeShape):
         return jax.lax.scan(lambda x, _: (physics(x), None), d, length=task.n_substeps)[0]
 
     def run(data, key):
-        d = _levels(shape, step, data, key, lambda k, n: _actions(task, k, n), data.qpos.shape[0])
+        d = _levels(task, shape, step, data, key, data.qpos.shape[0])
         return d.qpos.sum()
 
     return jax.jit(run)
@@ -162,7 +162,7 @@ def task_levels(task: tasks.Task, shape: TreeShape):
     step = jax.vmap(task.step)
 
     def run(states, key):
-        s = _levels(shape, step, states, key, lambda k, n: _actions(task, k, n), states.obs.shape[0])
+        s = _levels(task, shape, step, states, key, states.obs.shape[0])
         return s.obs.sum() + s.reward.sum() + s.done.sum()  # keep every output live
 
     return jax.jit(run)

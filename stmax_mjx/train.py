@@ -84,10 +84,10 @@ class Trainer:
         (nothing runs); seconds of each. With a persistent compilation cache on
         (`enable_compile_cache`), a later process training the same config loads them from
         there instead of compiling."""
-        keys = seed_keys(self.cfg)
-        ts = jax.eval_shape(self.init, keys)
+        ts = self.template()
         seconds = {}
-        for name, fn, args in (("init", self.init, (keys,)), ("iteration", self.iteration, (ts,)),
+        for name, fn, args in (("init", self.init, (seed_keys(self.cfg),)),
+                               ("iteration", self.iteration, (ts,)),
                                ("evaluate", self._evaluate, (ts, eval_keys(self.cfg, 0)))):
             t0 = time.perf_counter()
             fn.lower(*args).compile()
@@ -105,7 +105,8 @@ _TRAINERS: dict[config.Config, Trainer] = {}
 def enable_compile_cache(path: pathlib.Path | str) -> None:
     """Keep every compiled function in JAX's persistent compilation cache at ``path``: a process
     that compiles the same function again (same config, shapes, JAX version and device) loads it
-    from there; tracing still runs."""
+    from there; tracing still runs. (tests/conftest.py sets the cache itself, before mujoco is
+    imported.)"""
     pathlib.Path(path).mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
