@@ -1,0 +1,347 @@
+"""Where the time of one training iteration goes: the iteration split into its phases, by seeds.
+
+For each task and number of vmapped seeds S (``--seeds``) it times, side by side in one run
+(compiled separately, one warm-up each, timed runs alternated, best of ``--repeats``):
+
+* **physics**: ``T = ppo.num_steps`` batched ``task.step``s of the S x E envs under random actions
+  (no network): the floor under the rollout;
+* **collect**: ``vmap(ppo.collect)``: the rollout with the policy and value networks;
+* **update**: ``vmap(ppo.update)`` on a collected batch: GAE and the epochs x minibatches of SGD;
+* **iteration**: ``vmap(ppo.iteration)``, what ``stmax train`` runs (collect + update in one jit);
+* **loop**: ``--loop`` iterations the way `stmax_mjx.train.train` runs them (one dispatch per
+  iteration, the metrics fetched to the host after each), per iteration: the host's share is
+  ``loop - iteration``.
+
+Speeds are env steps per second of all seeds, ``S x E x T / seconds``. ``--profile DIR`` also traces
+``--loop`` iterations with ``jax.profiler`` and summarises the device planes: per iteration, the
+kernels launched, the seconds the device was busy (kernel time summed per stream) against the
+wall-clock, and the kernels that take the most time (names as XLA gives them); the raw trace stays
+in DIR. ``--xla-flags NAME=FLAGS ...`` runs the whole measurement once per entry in a child process
+with ``XLA_FLAGS=FLAGS`` (``default=`` for none) and reports each row's speed-up against the first
+entry, measured in the same run. A table goes to stdout, JSON to ``--out`` after every row.
+
+    python benchmarks/train_speed.py --tasks cartpole-swingup --seeds 1,5
+    python benchmarks/train_speed.py --seeds 1 --phases iteration,loop \\
+        --xla-flags default= triton=--xla_gpu_triton_gemm_any=true
+    python benchmarks/train_speed.py --seeds 1 --profile /tmp/prof --envs 16 \\
+        --set ppo.num_epochs=1                                    # a quick CPU check
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import time
+import traceback
+from typing import Any
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+import jax  # noqa: E402
+from _common import (  # noqa: E402
+    RESULTS,
+    device_slug,
+    header,
+    initial_states,
+    on_accelerator,
+    parse_ints,
+    parse_names,
+    table,
+    task_rollout,
+    write_json,
+)
+
+import tasks  # noqa: E402
+from stmax_mjx import config  # noqa: E402
+from stmax_mjx.ppo import PPO  # noqa: E402
+from stmax_mjx.train import device_peak_bytes, enable_compile_cache  # noqa: E402
+
+PHASES = ("physics", "collect", "update", "iteration", "loop")
+COLUMNS = (
+    ("variant", "variant", ""),
+    ("task", "task", ""),
+    ("seeds", "seeds", "d"),
+    ("envs", "E", "d"),
+    ("physics_ms", "physics ms", ".1f"),
+    ("collect_ms", "collect ms", ".1f"),
+    ("update_ms", "update ms", ".1f"),
+    ("iteration_ms", "iteration ms", ".1f"),
+    ("loop_ms", "loop ms/iter", ".1f"),
+    ("iteration_sps", "iteration env steps/s", ",.0f"),
+    ("loop_sps", "loop env steps/s", ",.0f"),
+    ("speedup", "loop speed-up vs first variant", ".3f"),
+    ("kernels_per_iteration", "kernels/iter", ",.0f"),
+    ("busy_fraction", "device busy", ".2f"),
+    ("device_peak_bytes", "device peak MiB", ".1f"),
+)
+
+
+def _compile(fn, args) -> tuple[Any, float]:
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def _best(fns: dict[str, tuple[Any, tuple]], repeats: int) -> dict[str, float]:
+    for fn, args in fns.values():
+        jax.block_until_ready(fn(*args))
+    best = {label: float("inf") for label in fns}
+    for _ in range(repeats):
+        for label, (fn, args) in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            best[label] = min(best[label], time.perf_counter() - t0)
+    return best
+
+
+def _loop(it, ts, n: int) -> tuple[Any, float]:
+    """``n`` iterations as `stmax_mjx.train.train` runs them: seconds per iteration."""
+    t0 = time.perf_counter()
+    for _ in range(n):
+        ts, metrics = it(ts)
+        jax.device_get(metrics)
+    return ts, (time.perf_counter() - t0) / n
+
+
+def summarize_trace(trace_dir: pathlib.Path, iterations: int, wall_s: float,
+                    top: int = 15) -> dict[str, Any]:
+    """Kernel counts, busy seconds and the heaviest kernels of the device planes of the newest
+    ``*.xplane.pb`` under ``trace_dir`` (``wall_s``: the traced loop's wall-clock)."""
+    from jax.profiler import ProfileData
+
+    files = sorted(trace_dir.rglob("*.xplane.pb"), key=lambda p: p.stat().st_mtime)
+    if not files:
+        return {"error": f"no *.xplane.pb under {trace_dir}"}
+    data = ProfileData.from_file(str(files[-1]))
+    lines, by_name = [], collections.Counter()
+    count_by_name = collections.Counter()
+    for plane in data.planes:
+        if not plane.name.startswith("/device:"):
+            continue
+        for line in plane.lines:
+            events = list(line.events)
+            if not events:
+                continue
+            busy = sum(e.duration_ns for e in events) * 1e-9
+            lines.append({"plane": plane.name, "line": line.name, "events": len(events),
+                          "busy_s": busy})
+            if "stream" in line.name.lower():
+                for e in events:
+                    by_name[e.name] += e.duration_ns * 1e-9
+                    count_by_name[e.name] += 1
+    streams = [x for x in lines if "stream" in x["line"].lower()]
+    kernels = sum(x["events"] for x in streams)
+    busy = max((x["busy_s"] for x in streams), default=0.0)
+    return {
+        "trace": str(files[-1]),
+        "lines": lines,
+        "kernels_per_iteration": kernels / iterations if streams else None,
+        "busy_s_per_iteration": busy / iterations if streams else None,
+        "busy_fraction": busy / wall_s if streams and wall_s > 0 else None,
+        "top_kernels": [{"name": n[:160], "s_per_iteration": s / iterations,
+                         "calls_per_iteration": count_by_name[n] / iterations}
+                        for n, s in by_name.most_common(top)],
+    }
+
+
+def bench(name: str, seeds: int, envs: int | None, overrides: list[str], phases: list[str],
+          repeats: int, loop: int, profile: pathlib.Path | None) -> dict[str, Any]:
+    preset = "gpu" if on_accelerator() else "cpu"
+    items = ([f"env.num_envs={envs}"] if envs else []) + ["eval.every=0", *overrides]
+    cfg = config.load(name, overrides=items, preset=preset)
+    ppo = PPO(cfg)
+    E, T = cfg.env.num_envs, cfg.ppo.num_steps
+    steps = seeds * E * T
+    row: dict[str, Any] = {"task": name, "seeds": seeds, "envs": E, "num_steps": T,
+                           "num_epochs": cfg.ppo.num_epochs,
+                           "num_minibatches": cfg.ppo.num_minibatches,
+                           "env_steps_per_iteration": steps,
+                           "xla_flags": os.environ.get("XLA_FLAGS", "")}
+    keys = jax.random.split(jax.random.key(0), seeds)
+    ts = jax.block_until_ready(jax.jit(jax.vmap(ppo.init))(keys))
+    fns: dict[str, tuple[Any, tuple]] = {}
+    if "physics" in phases:
+        fns["physics"] = (task_rollout(ppo.task, T),
+                          (initial_states(ppo.task, seeds * E), jax.random.key(1)))
+    if "collect" in phases or "update" in phases:
+        collect = jax.jit(jax.vmap(ppo.collect))
+        if "collect" in phases:
+            fns["collect"] = (collect, (ts,))
+        if "update" in phases:
+            _, batch, _ = collect(ts)
+            fns["update"] = (jax.jit(jax.vmap(ppo.update)), (ts, batch))
+    if "iteration" in phases or "loop" in phases:
+        fns["iteration"] = (jax.jit(jax.vmap(ppo.iteration)), (ts,))
+    compiled, compile_s = {}, {}
+    for label, (fn, args) in fns.items():
+        compiled[label], compile_s[label] = _compile(fn, args)
+    row["compile_s"] = compile_s
+    best = _best({k: (compiled[k], fns[k][1]) for k in fns}, repeats)
+    for label, s in best.items():
+        row[f"{label}_ms"] = 1e3 * s
+    if "iteration" in best:
+        row["iteration_sps"] = steps / best["iteration"]
+    if "loop" in phases:
+        it = compiled["iteration"]  # the iteration donates nothing here: ts can be reused
+        state = ts
+        state, _ = _loop(it, state, 2)  # warm-up
+        per = float("inf")
+        for _ in range(max(1, repeats // 2)):
+            state, s = _loop(it, state, loop)
+            per = min(per, s)
+        row.update(loop_ms=1e3 * per, loop_sps=steps / per)
+        if profile is not None:
+            profile.mkdir(parents=True, exist_ok=True)
+            with jax.profiler.trace(str(profile)):
+                state, s = _loop(it, state, loop)
+            row["profile"] = summarize_trace(profile, loop, s * loop)
+            for k in ("kernels_per_iteration", "busy_fraction", "busy_s_per_iteration"):
+                row[k] = row["profile"].get(k)
+    for a, b in (("physics", "iteration"), ("collect", "iteration"), ("update", "iteration")):
+        if a in best and b in best:
+            row[f"{a}_share"] = best[a] / best[b]
+    row["device_peak_bytes"] = device_peak_bytes()
+    return row
+
+
+def _show(row: dict[str, Any]) -> dict[str, Any]:
+    out = dict(row)
+    if out.get("device_peak_bytes") is not None:
+        out["device_peak_bytes"] = out["device_peak_bytes"] / 2**20
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--tasks", default="cartpole-swingup", help="comma-separated task names, or all")
+    p.add_argument("--seeds", default="1,5", help="comma-separated numbers of vmapped seeds")
+    p.add_argument("--envs", type=int, default=None, help="envs per seed (default: the config's)")
+    p.add_argument("--phases", default=",".join(PHASES),
+                   help=f"comma-separated subset of {','.join(PHASES)}")
+    p.add_argument("--repeats", type=int, default=5, help="timed runs of each (the best is reported)")
+    p.add_argument("--loop", type=int, default=10, help="iterations per timed loop")
+    p.add_argument("--profile", type=pathlib.Path, metavar="DIR",
+                   help="trace --loop iterations with jax.profiler into DIR and summarise it")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="config overrides, e.g. ppo.num_epochs=2")
+    p.add_argument("--xla-flags", nargs="*", metavar="NAME=FLAGS",
+                   help="run everything once per entry with XLA_FLAGS=FLAGS, in child processes")
+    p.add_argument("--compile-cache", metavar="DIR", help="JAX persistent compilation cache directory")
+    p.add_argument("--out", type=pathlib.Path, default=None,
+                   help="JSON file (default: benchmarks/results/train_speed-<device>.json)")
+    p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    phases = [x.strip() for x in args.phases.split(",") if x.strip()]
+    bad = [x for x in phases if x not in PHASES]
+    if bad:
+        p.error(f"unknown phases {bad}; known: {', '.join(PHASES)}")
+    variants = []
+    for entry in args.xla_flags or []:
+        if "=" not in entry:
+            p.error(f"--xla-flags entries are NAME=FLAGS, got {entry!r}")
+        variants.append(tuple(entry.split("=", 1)))
+    names = parse_names(args.tasks, tasks.names())
+    seeds = parse_ints(args.seeds)
+
+    if variants and not args.child:
+        return run_variants(args, variants, argv)
+    if args.compile_cache:
+        enable_compile_cache(args.compile_cache)
+    out = args.out or RESULTS / f"train_speed-{device_slug()}.json"
+    payload = {**header(argv), "repeats": args.repeats, "loop": args.loop, "overrides": args.set,
+               "rows": []}
+    if not args.child:
+        print(f"device: {payload['device']}  repeats: {args.repeats}", flush=True)
+    for name in names:
+        for s in seeds:
+            try:
+                row = bench(name, s, args.envs, args.set, phases, args.repeats, args.loop,
+                            args.profile / f"{name}-seeds{s}" if args.profile else None)
+            except Exception as e:  # a failing row is recorded and the run goes on
+                traceback.print_exc()
+                row = {"task": name, "seeds": s, "error": f"{type(e).__name__}: {e}"}
+            payload["rows"].append(row)
+            if args.child:
+                print(json.dumps(row), flush=True)
+                continue
+            write_json(out, payload)
+            print(json.dumps({k: v for k, v in row.items() if not isinstance(v, dict)}), flush=True)
+    if args.child:
+        return 0
+    return _finish(payload, out)
+
+
+def run_variants(args, variants: list[tuple[str, str]], argv: list[str] | None) -> int:
+    """The measurement once per XLA_FLAGS variant, each in a child process; speed-ups against
+    the first variant's rows."""
+    out = args.out or RESULTS / f"train_speed-{device_slug()}.json"
+    payload = {**header(argv), "repeats": args.repeats, "loop": args.loop, "overrides": args.set,
+               "variants": dict(variants), "rows": []}
+    print(f"device: {payload['device']}  variants: {[v for v, _ in variants]}", flush=True)
+    child_argv = []
+    skip = False
+    for a in (sys.argv[1:] if argv is None else list(argv)):
+        if skip and "=" in a and not a.startswith("--"):
+            continue  # a NAME=FLAGS entry of --xla-flags
+        skip = a == "--xla-flags"
+        if not skip:
+            child_argv.append(a)
+    base: dict[tuple, dict] = {}
+    for vname, flags in variants:
+        env = {**os.environ, "XLA_FLAGS": flags}
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, __file__, *child_argv, "--child"], env=env,
+                              capture_output=True, text=True)
+        rows = []
+        for line in proc.stdout.splitlines():
+            if line.startswith("{"):
+                with contextlib.suppress(json.JSONDecodeError):
+                    rows.append(json.loads(line))
+        if proc.returncode or not rows:
+            tail = "\n".join(proc.stderr.strip().splitlines()[-5:])
+            rows = [{"task": args.tasks, "error": f"child exited {proc.returncode}: {tail}"}]
+        for r in rows:
+            r["variant"] = vname
+            key = (r.get("task"), r.get("seeds"))
+            ms = r.get("loop_ms") or r.get("iteration_ms")
+            if vname == variants[0][0] and ms:
+                base[key] = r
+            elif key in base and ms:
+                ref = base[key].get("loop_ms") or base[key].get("iteration_ms")
+                r["speedup"] = ref / ms
+            payload["rows"].append(r)
+            print(json.dumps({k: v for k, v in r.items() if not isinstance(v, dict)}), flush=True)
+        print(f"variant {vname}: {time.perf_counter() - t0:.0f} s", flush=True)
+        write_json(out, payload)
+    for r in base.values():
+        r["speedup"] = 1.0
+    write_json(out, payload)
+    return _finish(payload, out)
+
+
+def _finish(payload: dict[str, Any], out: pathlib.Path) -> int:
+    print()
+    print(table([_show(r) for r in payload["rows"] if "error" not in r], COLUMNS))
+    for r in payload["rows"]:
+        if r.get("profile", {}).get("top_kernels"):
+            print(f"\nheaviest kernels, {r.get('variant', '')} {r['task']} seeds {r['seeds']} "
+                  "(ms per iteration, calls per iteration):")
+            for k in r["profile"]["top_kernels"][:10]:
+                print(f"  {1e3 * k['s_per_iteration']:8.2f}  {k['calls_per_iteration']:7.0f}  "
+                      f"{k['name'][:100]}")
+    errors = [r for r in payload["rows"] if "error" in r]
+    for r in errors:
+        print(f"ERROR {r.get('variant', '')} {r.get('task')} seeds {r.get('seeds')}: {r['error']}")
+    print(f"\nwrote {out}")
+    return 1 if errors else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
