@@ -8,12 +8,14 @@ For each task and number of vmapped seeds S (``--seeds``) it times, side by side
 * **collect**: ``vmap(ppo.collect)``: the rollout with the policy and value networks;
 * **update**: ``vmap(ppo.update)`` on a collected batch: GAE and the epochs x minibatches of SGD;
 * **iteration**: ``vmap(ppo.iteration)``, what ``stmax train`` runs (collect + update in one jit);
-* **loop**: ``--loop`` iterations the way `stmax_mjx.train.train` runs them (one dispatch per
-  iteration, the metrics fetched to the host after each), per iteration: the host's share is
-  ``loop - iteration``.
+* **loop**: ``--loop`` iterations with the metrics fetched to the host after each one (the host
+  waits for the device, then the device for the host), per iteration; the host's share is
+  ``loop - iteration``;
+* **overlap**: the same, one iteration behind, as `stmax_mjx.train.train` runs them: iteration
+  ``i + 1`` is dispatched before the metrics of ``i`` are fetched.
 
 Speeds are env steps per second of all seeds, ``S x E x T / seconds``. ``--profile DIR`` also traces
-``--loop`` iterations with ``jax.profiler`` and summarises the device planes: per iteration, the
+``--loop`` overlapped iterations with ``jax.profiler`` and summarises the device planes: per iteration, the
 kernels launched, the seconds the device was busy (kernel time summed per stream) against the
 wall-clock, and the kernels that take the most time (names as XLA gives them); the raw trace stays
 in DIR. ``--xla-flags NAME=FLAGS ...`` runs the whole measurement once per entry in a child process
@@ -21,7 +23,7 @@ with ``XLA_FLAGS=FLAGS`` (``default=`` for none) and reports each row's speed-up
 entry, measured in the same run. A table goes to stdout, JSON to ``--out`` after every row.
 
     python benchmarks/train_speed.py --tasks cartpole-swingup --seeds 1,5
-    python benchmarks/train_speed.py --seeds 1 --phases iteration,loop \\
+    python benchmarks/train_speed.py --seeds 1 --phases iteration,overlap \\
         --xla-flags default= triton=--xla_gpu_triton_gemm_any=true
     python benchmarks/train_speed.py --seeds 1 --profile /tmp/prof --envs 16 \\
         --set ppo.num_epochs=1                                    # a quick CPU check
@@ -63,7 +65,7 @@ from stmax_mjx import config  # noqa: E402
 from stmax_mjx.ppo import PPO  # noqa: E402
 from stmax_mjx.train import device_peak_bytes, enable_compile_cache  # noqa: E402
 
-PHASES = ("physics", "collect", "update", "iteration", "loop")
+PHASES = ("physics", "collect", "update", "iteration", "loop", "overlap")
 COLUMNS = (
     ("variant", "variant", ""),
     ("task", "task", ""),
@@ -74,9 +76,11 @@ COLUMNS = (
     ("update_ms", "update ms", ".1f"),
     ("iteration_ms", "iteration ms", ".1f"),
     ("loop_ms", "loop ms/iter", ".1f"),
+    ("overlap_ms", "overlap ms/iter", ".1f"),
     ("iteration_sps", "iteration env steps/s", ",.0f"),
     ("loop_sps", "loop env steps/s", ",.0f"),
-    ("speedup", "loop speed-up vs first variant", ".3f"),
+    ("overlap_sps", "overlap env steps/s", ",.0f"),
+    ("speedup", "speed-up vs first variant", ".3f"),
     ("kernels_per_iteration", "kernels/iter", ",.0f"),
     ("busy_fraction", "device busy", ".2f"),
     ("device_peak_bytes", "device peak MiB", ".1f"),
@@ -101,12 +105,21 @@ def _best(fns: dict[str, tuple[Any, tuple]], repeats: int) -> dict[str, float]:
     return best
 
 
-def _loop(it, ts, n: int) -> tuple[Any, float]:
-    """``n`` iterations as `stmax_mjx.train.train` runs them: seconds per iteration."""
+def _loop(it, ts, n: int, overlap: bool = False) -> tuple[Any, float]:
+    """``n`` iterations, the metrics fetched after each (``overlap``: one iteration behind, as
+    `stmax_mjx.train.train` does): seconds per iteration."""
     t0 = time.perf_counter()
+    pending = None
     for _ in range(n):
         ts, metrics = it(ts)
-        jax.device_get(metrics)
+        if not overlap:
+            jax.device_get(metrics)
+            continue
+        if pending is not None:
+            jax.device_get(pending)
+        pending = metrics
+    if pending is not None:
+        jax.device_get(pending)
     return ts, (time.perf_counter() - t0) / n
 
 
@@ -177,7 +190,7 @@ def bench(name: str, seeds: int, envs: int | None, overrides: list[str], phases:
         if "update" in phases:
             _, batch, _ = collect(ts)
             fns["update"] = (jax.jit(jax.vmap(ppo.update)), (ts, batch))
-    if "iteration" in phases or "loop" in phases:
+    if {"iteration", "loop", "overlap"} & set(phases):
         fns["iteration"] = (jax.jit(jax.vmap(ppo.iteration)), (ts,))
     compiled, compile_s = {}, {}
     for label, (fn, args) in fns.items():
@@ -188,22 +201,24 @@ def bench(name: str, seeds: int, envs: int | None, overrides: list[str], phases:
         row[f"{label}_ms"] = 1e3 * s
     if "iteration" in best:
         row["iteration_sps"] = steps / best["iteration"]
-    if "loop" in phases:
-        it = compiled["iteration"]  # the iteration donates nothing here: ts can be reused
-        state = ts
-        state, _ = _loop(it, state, 2)  # warm-up
+    it = compiled.get("iteration")  # the iteration donates nothing here: ts can be reused
+    state = ts
+    for phase, overlap in (("loop", False), ("overlap", True)):
+        if phase not in phases:
+            continue
+        state, _ = _loop(it, state, 2, overlap)  # warm-up
         per = float("inf")
         for _ in range(max(1, repeats // 2)):
-            state, s = _loop(it, state, loop)
+            state, s = _loop(it, state, loop, overlap)
             per = min(per, s)
-        row.update(loop_ms=1e3 * per, loop_sps=steps / per)
-        if profile is not None:
-            profile.mkdir(parents=True, exist_ok=True)
-            with jax.profiler.trace(str(profile)):
-                state, s = _loop(it, state, loop)
-            row["profile"] = summarize_trace(profile, loop, s * loop)
-            for k in ("kernels_per_iteration", "busy_fraction", "busy_s_per_iteration"):
-                row[k] = row["profile"].get(k)
+        row.update({f"{phase}_ms": 1e3 * per, f"{phase}_sps": steps / per})
+    if profile is not None and it is not None:
+        profile.mkdir(parents=True, exist_ok=True)
+        with jax.profiler.trace(str(profile)):
+            state, s = _loop(it, state, loop, overlap=True)
+        row["profile"] = summarize_trace(profile, loop, s * loop)
+        for k in ("kernels_per_iteration", "busy_fraction", "busy_s_per_iteration"):
+            row[k] = row["profile"].get(k)
     for a, b in (("physics", "iteration"), ("collect", "iteration"), ("update", "iteration")):
         if a in best and b in best:
             row[f"{a}_share"] = best[a] / best[b]
@@ -310,11 +325,12 @@ def run_variants(args, variants: list[tuple[str, str]], argv: list[str] | None) 
         for r in rows:
             r["variant"] = vname
             key = (r.get("task"), r.get("seeds"))
-            ms = r.get("loop_ms") or r.get("iteration_ms")
+            ms = r.get("overlap_ms") or r.get("loop_ms") or r.get("iteration_ms")
             if vname == variants[0][0] and ms:
                 base[key] = r
             elif key in base and ms:
-                ref = base[key].get("loop_ms") or base[key].get("iteration_ms")
+                ref = (base[key].get("overlap_ms") or base[key].get("loop_ms")
+                       or base[key].get("iteration_ms"))
                 r["speedup"] = ref / ms
             payload["rows"].append(r)
             print(json.dumps({k: v for k, v in r.items() if not isinstance(v, dict)}), flush=True)

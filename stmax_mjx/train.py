@@ -254,29 +254,27 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
     last_eval: float | None = None
     compile_time = None
     steady_time = 0.0
-    for it in range(start + 1, end + 1):
-        t_it = time.perf_counter()
-        ts, metrics = trainer.iteration(ts)
+    # The host runs one iteration behind the device: iteration `it` is dispatched before the
+    # metrics of `it - 1` are fetched and logged, so the device never waits on the host's
+    # bookkeeping. Evaluation and checkpoints need the state after `it`, so before them the
+    # pipeline drains. An iteration's seconds are from the previous one's metrics (or the end of
+    # host work) to its own.
+    t_mark = time.perf_counter()
+    pending = None
+
+    def finish(it: int, metrics: dict[str, jax.Array]) -> None:
+        nonlocal compile_time, steady_time, t_mark, last_eval
         metrics = _mean_over_seeds(jax.device_get(metrics))
-        dt = time.perf_counter() - t_it
+        now = time.perf_counter()
+        dt, t_mark = now - t_mark, now
         if compile_time is None:
             compile_time = dt
         else:
             steady_time += dt
-        env_steps = it * steps_per_iter
-        elapsed = prior_time + time.perf_counter() - t0
-        record = {"kind": "train", "iteration": it, "env_steps": env_steps, "time": elapsed,
+        record = {"kind": "train", "iteration": it, "env_steps": it * steps_per_iter,
+                  "time": prior_time + now - t0,
                   "sps": steps_per_iter * cfg.train.num_seeds / dt, **metrics}
         log.write(record)
-        if cfg.eval.every and (it % cfg.eval.every == 0 or it == n_iter):
-            returns = trainer.evaluate(ts, eval_keys(cfg, it))
-            for mode, r in returns.items():
-                log.write(eval_record(r, mode, it, env_steps, elapsed))
-            last_eval = float(returns["mean"].mean())
-        if it % cfg.train.checkpoint_every == 0 or it == end:
-            checkpoint.save(ckpt_dir, it, ts, {**meta, "env_steps": env_steps,
-                                               "time": prior_time + time.perf_counter() - t0},
-                            keep=cfg.train.keep_checkpoints)
         if bar is not None:
             bar.update(steps_per_iter)
             post = {"sps": f"{record['sps']:.3g}"}
@@ -285,6 +283,30 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
             if last_eval is not None:
                 post["eval"] = f"{last_eval:.1f}"
             bar.set_postfix(post, refresh=False)
+
+    for it in range(start + 1, end + 1):
+        ts, metrics = trainer.iteration(ts)
+        if pending is not None:
+            finish(*pending)
+        pending = (it, metrics)
+        do_eval = bool(cfg.eval.every) and (it % cfg.eval.every == 0 or it == n_iter)
+        do_ckpt = it % cfg.train.checkpoint_every == 0 or it == end
+        if not (do_eval or do_ckpt):
+            continue
+        finish(*pending)
+        pending = None
+        env_steps = it * steps_per_iter
+        elapsed = prior_time + time.perf_counter() - t0
+        if do_eval:
+            returns = trainer.evaluate(ts, eval_keys(cfg, it))
+            for mode, r in returns.items():
+                log.write(eval_record(r, mode, it, env_steps, elapsed))
+            last_eval = float(returns["mean"].mean())
+        if do_ckpt:
+            checkpoint.save(ckpt_dir, it, ts, {**meta, "env_steps": env_steps,
+                                               "time": prior_time + time.perf_counter() - t0},
+                            keep=cfg.train.keep_checkpoints)
+        t_mark = time.perf_counter()
     if bar is not None:
         bar.close()
     wall = prior_time + time.perf_counter() - t0
