@@ -99,15 +99,18 @@ def mjx_rollout(task: Task, steps: int) -> Callable:
     return jax.jit(rollout)
 
 
-def measure(fns: dict[str, tuple[Callable, tuple]], repeats: int) -> dict[str, dict[str, float]]:
+def measure(fns: dict[str, tuple[Callable, tuple]], repeats: int,
+            compiled: dict[str, Any] | None = None) -> dict[str, dict[str, float]]:
     """Time several jitted functions ``{label: (fn, args)}`` against each other.
 
     Each is compiled (timed separately) and run once to warm up; then the timed runs are
     interleaved (a, b, a, b, ...) so that load from other processes hits all of them alike. Returns,
     per label, compile seconds and the best and median run seconds (the best is the least disturbed
-    by a shared machine; the tables use it).
+    by a shared machine; the tables use it). ``compiled``, if given, receives the compiled
+    functions (to run them again without compiling).
     """
-    compiled, out = {}, {}
+    compiled = {} if compiled is None else compiled
+    out: dict[str, dict[str, float]] = {}
     for label, (fn, args) in fns.items():
         t0 = time.perf_counter()
         compiled[label] = fn.lower(*args).compile()

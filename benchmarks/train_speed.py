@@ -52,6 +52,7 @@ from _common import (  # noqa: E402
     device_slug,
     header,
     initial_states,
+    measure,
     on_accelerator,
     parse_ints,
     parse_names,
@@ -85,24 +86,6 @@ COLUMNS = (
     ("busy_fraction", "device busy", ".2f"),
     ("device_peak_bytes", "device peak MiB", ".1f"),
 )
-
-
-def _compile(fn, args) -> tuple[Any, float]:
-    t0 = time.perf_counter()
-    compiled = fn.lower(*args).compile()
-    return compiled, time.perf_counter() - t0
-
-
-def _best(fns: dict[str, tuple[Any, tuple]], repeats: int) -> dict[str, float]:
-    for fn, args in fns.values():
-        jax.block_until_ready(fn(*args))
-    best = {label: float("inf") for label in fns}
-    for _ in range(repeats):
-        for label, (fn, args) in fns.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(*args))
-            best[label] = min(best[label], time.perf_counter() - t0)
-    return best
 
 
 def _loop(it, ts, n: int, overlap: bool = False) -> tuple[Any, float]:
@@ -192,16 +175,15 @@ def bench(name: str, seeds: int, envs: int | None, overrides: list[str], phases:
             fns["update"] = (jax.jit(jax.vmap(ppo.update)), (ts, batch))
     if {"iteration", "loop", "overlap"} & set(phases):
         fns["iteration"] = (jax.jit(jax.vmap(ppo.iteration)), (ts,))
-    compiled, compile_s = {}, {}
-    for label, (fn, args) in fns.items():
-        compiled[label], compile_s[label] = _compile(fn, args)
-    row["compile_s"] = compile_s
-    best = _best({k: (compiled[k], fns[k][1]) for k in fns}, repeats)
+    compiled: dict[str, Any] = {}
+    timed = measure(fns, repeats, compiled)  # compiled, warmed up, timed runs alternated
+    row["compile_s"] = {label: t["compile_s"] for label, t in timed.items()}
+    best = {label: t["best_s"] for label, t in timed.items()}
     for label, s in best.items():
         row[f"{label}_ms"] = 1e3 * s
     if "iteration" in best:
         row["iteration_sps"] = steps / best["iteration"]
-    it = compiled.get("iteration")  # the iteration donates nothing here: ts can be reused
+    it = compiled.get("iteration")  # it donates nothing here, so ts can be reused
     state = ts
     for phase, overlap in (("loop", False), ("overlap", True)):
         if phase not in phases:
