@@ -18,13 +18,15 @@ Speeds are env steps per second of all seeds, ``S x E x T / seconds``. ``--profi
 ``--loop`` overlapped iterations with ``jax.profiler`` and summarises the device planes: per iteration, the
 kernels launched, the seconds the device was busy (kernel time summed per stream) against the
 wall-clock, and the kernels that take the most time (names as XLA gives them); the raw trace stays
-in DIR. ``--xla-flags NAME=FLAGS ...`` runs the whole measurement once per entry in a child process
-with ``XLA_FLAGS=FLAGS`` (``default=`` for none) and reports each row's speed-up against the first
-entry, measured in the same run. A table goes to stdout, JSON to ``--out`` after every row.
+in DIR. ``--variants NAME:VAR=VALUE;VAR=VALUE ...`` runs the whole measurement once per entry in a
+child process with those environment variables set (``NAME:`` for none), e.g. ``XLA_FLAGS`` or
+``STMAX_SMALL_LINALG`` (`tasks.small_linalg`), and reports each row's speed-up (of the overlapped
+loop where measured) against the first entry, measured in the same run. A table goes to stdout,
+JSON to ``--out`` after every row.
 
     python benchmarks/train_speed.py --tasks cartpole-swingup --seeds 1,5
     python benchmarks/train_speed.py --seeds 1 --phases iteration,overlap \\
-        --xla-flags default= triton=--xla_gpu_triton_gemm_any=true
+        --variants default: linalg:STMAX_SMALL_LINALG=1 triton:XLA_FLAGS=--xla_gpu_triton_gemm_any=true
     python benchmarks/train_speed.py --seeds 1 --profile /tmp/prof --envs 16 \\
         --set ppo.num_epochs=1                                    # a quick CPU check
 """
@@ -159,7 +161,8 @@ def bench(name: str, seeds: int, envs: int | None, overrides: list[str], phases:
                            "num_epochs": cfg.ppo.num_epochs,
                            "num_minibatches": cfg.ppo.num_minibatches,
                            "env_steps_per_iteration": steps,
-                           "xla_flags": os.environ.get("XLA_FLAGS", "")}
+                           "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                           "small_linalg": os.environ.get("STMAX_SMALL_LINALG", "")}
     keys = jax.random.split(jax.random.key(0), seeds)
     ts = jax.block_until_ready(jax.jit(jax.vmap(ppo.init))(keys))
     fns: dict[str, tuple[Any, tuple]] = {}
@@ -228,8 +231,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="trace --loop iterations with jax.profiler into DIR and summarise it")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="config overrides, e.g. ppo.num_epochs=2")
-    p.add_argument("--xla-flags", nargs="*", metavar="NAME=FLAGS",
-                   help="run everything once per entry with XLA_FLAGS=FLAGS, in child processes")
+    p.add_argument("--variants", nargs="*", metavar="NAME:VAR=VALUE;...",
+                   help="run everything once per entry, in a child process with those environment "
+                        "variables (e.g. XLA_FLAGS, STMAX_SMALL_LINALG)")
     p.add_argument("--compile-cache", metavar="DIR", help="JAX persistent compilation cache directory")
     p.add_argument("--out", type=pathlib.Path, default=None,
                    help="JSON file (default: benchmarks/results/train_speed-<device>.json)")
@@ -239,11 +243,13 @@ def main(argv: list[str] | None = None) -> int:
     bad = [x for x in phases if x not in PHASES]
     if bad:
         p.error(f"unknown phases {bad}; known: {', '.join(PHASES)}")
-    variants = []
-    for entry in args.xla_flags or []:
-        if "=" not in entry:
-            p.error(f"--xla-flags entries are NAME=FLAGS, got {entry!r}")
-        variants.append(tuple(entry.split("=", 1)))
+    variants: list[tuple[str, dict[str, str]]] = []
+    for entry in args.variants or []:
+        name, colon, spec = entry.partition(":")
+        pairs = [x.partition("=") for x in spec.split(";") if x.strip()]
+        if not colon or not name or any(not k or not eq for k, eq, _ in pairs):
+            p.error(f"--variants entries are NAME:VAR=VALUE;VAR=VALUE, got {entry!r}")
+        variants.append((name, {k: v for k, _, v in pairs}))
     names = parse_names(args.tasks, tasks.names())
     seeds = parse_ints(args.seeds)
 
@@ -275,24 +281,23 @@ def main(argv: list[str] | None = None) -> int:
     return _finish(payload, out)
 
 
-def run_variants(args, variants: list[tuple[str, str]], argv: list[str] | None) -> int:
-    """The measurement once per XLA_FLAGS variant, each in a child process; speed-ups against
-    the first variant's rows."""
+def run_variants(args, variants: list[tuple[str, dict[str, str]]], argv: list[str] | None) -> int:
+    """The measurement once per variant (environment variables), each in a child process;
+    speed-ups against the first variant's rows."""
     out = args.out or RESULTS / f"train_speed-{device_slug()}.json"
     payload = {**header(argv), "repeats": args.repeats, "loop": args.loop, "overrides": args.set,
                "variants": dict(variants), "rows": []}
     print(f"device: {payload['device']}  variants: {[v for v, _ in variants]}", flush=True)
-    child_argv = []
-    skip = False
+    child_argv, skip = [], False
     for a in (sys.argv[1:] if argv is None else list(argv)):
-        if skip and "=" in a and not a.startswith("--"):
-            continue  # a NAME=FLAGS entry of --xla-flags
-        skip = a == "--xla-flags"
+        if skip and ":" in a and not a.startswith("--"):
+            continue  # an entry of --variants
+        skip = a == "--variants"
         if not skip:
             child_argv.append(a)
     base: dict[tuple, dict] = {}
-    for vname, flags in variants:
-        env = {**os.environ, "XLA_FLAGS": flags}
+    for vname, extra in variants:
+        env = {**os.environ, **extra}
         t0 = time.perf_counter()
         proc = subprocess.run([sys.executable, __file__, *child_argv, "--child"], env=env,
                               capture_output=True, text=True)

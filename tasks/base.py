@@ -29,8 +29,12 @@ import mujoco
 import numpy as np
 from flax import struct
 
+from tasks import small_linalg
+
 with contextlib.redirect_stdout(io.StringIO()):  # mujoco.mjx prints when the optional warp is absent
     from mujoco import mjx
+
+small_linalg.install_from_env()
 
 
 @struct.dataclass

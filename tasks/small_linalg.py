@@ -1,0 +1,137 @@
+"""Small dense Cholesky factorisations and triangular solves as plain elementwise code on GPUs.
+
+MJX factorises the mass matrix (``smooth.factor_m``) and the Newton solver's Hessian
+(``solver._update_gradient``) with ``jax.scipy.linalg.cho_factor`` / ``cho_solve``: an ``nv x nv``
+matrix per env, with nv = 2 (cartpole) to 9 (walker, cheetah). On CUDA, JAX lowers these to
+cuSOLVER's batched ``potrf`` and cuBLAS's batched ``trsm``: each call launches several kernels
+(pointer arrays, copies, the factorisation) for matrices of a few numbers each. A GPU profile of one
+cartpole training iteration (``benchmarks/train_speed.py --profile``, H100, 2026-12-14) counted
+480 ``potrf`` and 960 ``trsm`` calls per iteration, about 14 ms of its 72 ms of kernel time, and
+33,722 kernel launches in all.
+
+`install` registers, for the ``cuda`` platform only, lowerings of ``cholesky_p`` and
+``triangular_solve_p`` that write the factorisation and the substitutions out element by element
+(unrolled over the matrix size, vectorised over the batch) when the matrix is real and at most
+`MAX_SIZE` wide, so XLA fuses them into a few kernels with the code around them. Larger or complex
+matrices keep JAX's own lowering. The arithmetic is the textbook algorithm's, so results agree
+with cuSOLVER's to rounding. As in JAX, a matrix that is not positive definite factorises to all
+NaN. Other platforms are not touched. `tasks.base` calls `install` on import when
+``STMAX_SMALL_LINALG=1`` is in the environment (off by default until its GPU speed-up is measured).
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax.numpy as jnp
+
+MAX_SIZE = 16
+_installed: dict[tuple[str, object], object] = {}
+
+
+def cholesky(a: jnp.ndarray) -> jnp.ndarray:
+    """Lower Cholesky factor of (..., n, n) ``a`` (its lower triangle is read), zeros above the
+    diagonal; all NaN where ``a`` is not positive definite."""
+    n = a.shape[-1]
+    L: list[list[jnp.ndarray | None]] = [[None] * n for _ in range(n)]
+    ok = jnp.ones(a.shape[:-2], bool)
+    for j in range(n):
+        s = a[..., j, j]
+        for k in range(j):
+            s = s - L[j][k] * L[j][k]
+        ok = ok & (s > 0)
+        d = jnp.sqrt(jnp.maximum(s, 0))
+        L[j][j] = d
+        for i in range(j + 1, n):
+            t = a[..., i, j]
+            for k in range(j):
+                t = t - L[i][k] * L[j][k]
+            L[i][j] = t / d
+    zero = jnp.zeros(a.shape[:-2], a.dtype)
+    rows = [jnp.stack([L[i][j] if j <= i else zero for j in range(n)], axis=-1) for i in range(n)]
+    out = jnp.stack(rows, axis=-2)
+    return jnp.where(ok[..., None, None], out, jnp.nan)
+
+
+def triangular_solve(a: jnp.ndarray, b: jnp.ndarray, *, left_side: bool, lower: bool,
+                     transpose_a: bool, conjugate_a: bool, unit_diagonal: bool) -> jnp.ndarray:
+    """``lax.linalg.triangular_solve`` for real ``a`` (..., n, n): X with op(a) X = b
+    (``left_side``) or X op(a) = b, op(a) = a or a^T; only the triangle ``lower`` names is read."""
+    del conjugate_a  # real
+    if not left_side:  # X op(a) = b  <=>  op(a)^T X^T = b^T
+        x = triangular_solve(a, jnp.swapaxes(b, -1, -2), left_side=True, lower=lower,
+                             transpose_a=not transpose_a, conjugate_a=False,
+                             unit_diagonal=unit_diagonal)
+        return jnp.swapaxes(x, -1, -2)
+    n = a.shape[-1]
+
+    def t(i, j):  # element (i, j) of op(a)
+        return a[..., j, i] if transpose_a else a[..., i, j]
+
+    forward = lower != transpose_a  # op(a) is lower triangular
+    order = range(n) if forward else range(n - 1, -1, -1)
+    x: list[jnp.ndarray | None] = [None] * n
+    for i in order:
+        r = b[..., i, :]
+        for j in (range(i) if forward else range(i + 1, n)):
+            r = r - t(i, j)[..., None] * x[j]
+        x[i] = r if unit_diagonal else r / t(i, i)[..., None]
+    return jnp.stack(x, axis=-2)
+
+
+def _rule(impl, fallback, operand_index: int):
+    from jax.interpreters import mlir
+
+    lowered = mlir.lower_fun(impl, multiple_results=False)
+
+    def rule(ctx, *args, **params):
+        aval = ctx.avals_in[operand_index]
+        small = aval.shape[-1] <= MAX_SIZE and jnp.issubdtype(aval.dtype, jnp.floating)
+        if small:
+            return lowered(ctx, *args, **params)
+        return fallback(ctx, *args, **params)
+
+    return rule
+
+
+def install(platform: str = "cuda") -> bool:
+    """Register the small-matrix lowerings for ``platform`` (idempotent). Returns whether they
+    are in place; ``False`` where this JAX keeps its rules elsewhere (nothing is changed then)."""
+    from jax._src.interpreters import mlir as mlir_internal
+    from jax._src.lax import linalg
+    from jax.interpreters import mlir
+
+    try:
+        table = mlir_internal._platform_specific_lowerings[platform]
+        common = mlir_internal._lowerings
+    except AttributeError:  # a JAX that keeps its lowering rules elsewhere
+        return False
+    for prim, impl, index in ((linalg.cholesky_p, lambda x: cholesky(x), 0),
+                              (linalg.triangular_solve_p, triangular_solve, 0)):
+        if (platform, prim) in _installed:
+            continue
+        entry = table.get(prim) or common.get(prim)
+        if entry is None:
+            return False
+        _installed[(platform, prim)] = entry
+        try:
+            mlir.register_lowering(prim, _rule(impl, entry.rule, index), platform=platform)
+        except NotImplementedError:  # platform unknown to this jaxlib
+            del _installed[(platform, prim)]
+            return False
+    return True
+
+
+def install_from_env() -> bool:
+    """`install` for ``cuda`` if ``STMAX_SMALL_LINALG=1`` is set."""
+    return os.environ.get("STMAX_SMALL_LINALG", "0") == "1" and install("cuda")
+
+
+def uninstall(platform: str = "cuda") -> None:
+    """Put back the lowerings `install` replaced on ``platform`` (for tests)."""
+    from jax._src.interpreters import mlir as mlir_internal
+
+    for (p, prim), entry in list(_installed.items()):
+        if p == platform:
+            mlir_internal._platform_specific_lowerings[p][prim] = entry
+            del _installed[(p, prim)]
