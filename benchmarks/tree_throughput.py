@@ -24,6 +24,7 @@ it) it measures, side by side in one run:
   ``memory_stats`` (GPU), the device's peak bytes in use so far (a running maximum over the run,
   so rows come smallest first).
 
+``--no-split`` times only the expansion and bare physics (half the compiles).
 ``--compile-cache DIR --precompile N`` compiles the rows in N child processes while the parent
 times earlier rows (the parent then loads each row from the cache; the compile seconds reported
 are the children's); ``--compile-only`` fills the cache and times nothing.
@@ -176,10 +177,11 @@ def _config(name: str, envs: int, overrides: list[str], tree: dict[str, Any]) ->
 
 
 def row_functions(name: str, branching: tuple[int, ...], max_width: int, envs: int,
-                  overrides: list[str], train: bool, concrete: bool = True
+                  overrides: list[str], train: bool, split: bool = True, concrete: bool = True
                   ) -> tuple[dict[str, Any], PPO, dict[str, tuple[Any, tuple]]]:
-    """(row description, PPO, ``{label: (jitted function, args)}``) of one row; ``concrete=False``
-    gives abstract arguments (for compiling only)."""
+    """(row description, PPO, ``{label: (jitted function, args)}``) of one row; ``split=False``
+    leaves out the task-step and vmapped-step variants; ``concrete=False`` gives abstract
+    arguments (for compiling only)."""
     depth = len(branching)
     tree = {"depth": depth, "max_width": max_width,
             "branching": "[" + ",".join(map(str, branching)) + "]"} if depth else {"depth": 0}
@@ -199,8 +201,10 @@ def row_functions(name: str, branching: tuple[int, ...], max_width: int, envs: i
                    physics_steps_per_decision=(shape.edges + 1) * task.n_substeps)
         states, key = ts.env.env, jax.random.key(1)
         fns["tree"] = (jax.jit(ppo.expand_trees), (ts.params, ts.obs_stats, states, key))
-        fns["nested"] = (jax.jit(functools.partial(ppo.expand_trees, flat_step=False)), fns["tree"][1])
-        fns["task"] = (task_levels(task, shape), (states, key))
+        if split:
+            fns["nested"] = (jax.jit(functools.partial(ppo.expand_trees, flat_step=False)),
+                             fns["tree"][1])
+            fns["task"] = (task_levels(task, shape), (states, key))
         fns["mjx"] = (bare_physics(task, shape), (states.data, key))
     if train:
         fns["it"] = (jax.jit(ppo.iteration), (ts,))
@@ -217,9 +221,9 @@ def compile_row(*row_args) -> dict[str, Any]:
 
 
 def bench_row(name: str, branching: tuple[int, ...], max_width: int, envs: int, repeats: int,
-              overrides: list[str], train: bool, precompiled: dict[str, Any] | None = None
-              ) -> dict[str, Any]:
-    row, ppo, fns = row_functions(name, branching, max_width, envs, overrides, train)
+              overrides: list[str], train: bool, precompiled: dict[str, Any] | None = None,
+              split: bool = True) -> dict[str, Any]:
+    row, ppo, fns = row_functions(name, branching, max_width, envs, overrides, train, split)
     compiled, seconds, nbytes = {}, {}, {}
     for label, (fn, args) in fns.items():
         compiled[label], seconds[label], nbytes[label] = _compile(fn, args)
@@ -228,16 +232,20 @@ def bench_row(name: str, branching: tuple[int, ...], max_width: int, envs: int, 
         seconds = {**seconds, **precompiled["compile_s"]}
     args = {label: a for label, (_, a) in fns.items()}
     if row["depth"]:
-        best = _time({k: compiled[k] for k in ("tree", "nested", "task", "mjx")}, args, repeats)
+        labels = [k for k in ("tree", "nested", "task", "mjx") if k in compiled]
+        best = _time({k: compiled[k] for k in labels}, args, repeats)
         edges = envs * row["edges"]
-        row.update(tree_eps=edges / best["tree"], task_eps=edges / best["task"],
-                   mjx_eps=edges / best["mjx"], ratio=best["mjx"] / best["tree"],
-                   nested_ratio=best["mjx"] / best["nested"], nested_best_s=best["nested"],
-                   task_ratio=best["mjx"] / best["task"], tree_best_s=best["tree"],
-                   task_best_s=best["task"], mjx_best_s=best["mjx"],
-                   expand_compile_s=seconds["tree"], task_compile_s=seconds["task"],
+        row.update(tree_eps=edges / best["tree"], mjx_eps=edges / best["mjx"],
+                   ratio=best["mjx"] / best["tree"], tree_best_s=best["tree"],
+                   mjx_best_s=best["mjx"], expand_compile_s=seconds["tree"],
                    mjx_compile_s=seconds["mjx"], expand_bytes=nbytes["tree"],
-                   task_bytes=nbytes["task"], mjx_bytes=nbytes["mjx"])
+                   mjx_bytes=nbytes["mjx"])
+        if "nested" in best:
+            row.update(nested_ratio=best["mjx"] / best["nested"], nested_best_s=best["nested"])
+        if "task" in best:
+            row.update(task_eps=edges / best["task"], task_ratio=best["mjx"] / best["task"],
+                       task_best_s=best["task"], task_compile_s=seconds["task"],
+                       task_bytes=nbytes["task"])
     if train:
         best = _time({"it": compiled["it"]}, args, repeats)["it"]
         decisions = envs * ppo.cfg.ppo.num_steps
@@ -273,6 +281,9 @@ def main(argv: list[str] | None = None) -> int:
                         f"below K is skipped; default {DEFAULT_MAX_WIDTHS})")
     p.add_argument("--repeats", type=int, default=5, help="timed runs of each (the best is reported)")
     p.add_argument("--no-train", action="store_true", help="skip the training iterations")
+    p.add_argument("--no-split", action="store_true",
+                   help="time only the expansion against bare physics (no task-step or vmapped-step "
+                        "variants: half the compiles)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="config overrides for every row, e.g. ppo.num_epochs=2")
     p.add_argument("--out", type=pathlib.Path, default=None,
@@ -316,7 +327,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.compile_row is not None:  # a --precompile child: compile one row, print the seconds
         name, b, w = jobs[args.compile_row]
-        print(json.dumps(compile_row(name, b, w, envs, args.set, not args.no_train)))
+        print(json.dumps(compile_row(name, b, w, envs, args.set, not args.no_train,
+                                     not args.no_split)))
         return 0
     pre = None
     if args.precompile:
@@ -335,7 +347,8 @@ def main(argv: list[str] | None = None) -> int:
             precompiled = pre.wait(i) if pre else None
             if precompiled and "error" in precompiled:
                 print(f"{label}: {precompiled['error']}", flush=True)
-            row = bench_row(name, b, w, envs, args.repeats, args.set, not args.no_train, precompiled)
+            row = bench_row(name, b, w, envs, args.repeats, args.set, not args.no_train, precompiled,
+                            not args.no_split)
         except Exception as e:  # a failing row is recorded and the run goes on
             traceback.print_exc()
             row = {"task": name, "depth": len(b), "branching": list(b), "max_width": w,
@@ -347,9 +360,11 @@ def main(argv: list[str] | None = None) -> int:
             continue
         parts = [label + ":"]
         if "ratio" in row:
-            parts.append(f"tree {row['tree_eps']:,.0f} edges/s, task step {row['task_eps']:,.0f}, "
-                         f"bare mjx {row['mjx_eps']:,.0f}, ratio {row['ratio']:.3f} "
-                         f"(vmapped step {row['nested_ratio']:.3f}, task step {row['task_ratio']:.3f})")
+            parts.append(f"tree {row['tree_eps']:,.0f} edges/s, bare mjx {row['mjx_eps']:,.0f}, "
+                         f"ratio {row['ratio']:.3f}")
+            if "nested_ratio" in row:
+                parts.append(f"(vmapped step {row['nested_ratio']:.3f}, "
+                             f"task step {row['task_ratio']:.3f})")
         if "train_dps" in row:
             parts.append(f"train {row['train_dps']:,.0f} decisions/s")
         print("  ".join(parts), flush=True)
