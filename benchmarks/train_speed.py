@@ -67,6 +67,7 @@ import tasks  # noqa: E402
 from stmax_mjx import config  # noqa: E402
 from stmax_mjx.ppo import PPO  # noqa: E402
 from stmax_mjx.train import device_peak_bytes, enable_compile_cache  # noqa: E402
+from tasks import small_linalg  # noqa: E402
 
 PHASES = ("physics", "collect", "update", "iteration", "loop", "overlap")
 COLUMNS = (
@@ -162,7 +163,7 @@ def bench(name: str, seeds: int, envs: int | None, overrides: list[str], phases:
                            "num_minibatches": cfg.ppo.num_minibatches,
                            "env_steps_per_iteration": steps,
                            "xla_flags": os.environ.get("XLA_FLAGS", ""),
-                           "small_linalg": os.environ.get("STMAX_SMALL_LINALG", "")}
+                           "small_linalg": small_linalg.installed()}
     keys = jax.random.split(jax.random.key(0), seeds)
     ts = jax.block_until_ready(jax.jit(jax.vmap(ppo.init))(keys))
     fns: dict[str, tuple[Any, tuple]] = {}

@@ -127,6 +127,11 @@ def install_from_env() -> bool:
     return os.environ.get("STMAX_SMALL_LINALG", "0") == "1" and install("cuda")
 
 
+def installed(platform: str = "cuda") -> bool:
+    """Whether `install` has replaced the lowerings on ``platform``."""
+    return any(p == platform for p, _ in _installed)
+
+
 def uninstall(platform: str = "cuda") -> None:
     """Put back the lowerings `install` replaced on ``platform`` (for tests)."""
     from jax._src.interpreters import mlir as mlir_internal

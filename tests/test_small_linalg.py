@@ -62,13 +62,15 @@ def test_mjx_step_through_small_lowerings():
     ref_fn = jax.jit(roll)
     assert "potrf" in ref_fn.lower(states).as_text()
     ref = ref_fn(states)
-    assert small_linalg.install("cpu")
+    assert small_linalg.install("cpu") and small_linalg.installed("cpu")
     try:
         fn = jax.jit(lambda s: roll(s))  # a new function: lowered with the new rules
         text = fn.lower(states).as_text()
         out = fn(states)
     finally:
         small_linalg.uninstall("cpu")
+    assert not small_linalg.installed("cpu")
+    assert "potrf" in jax.jit(lambda s: roll(s)).lower(states).as_text()  # JAX's own rules again
     assert "potrf" not in text and "trsm" not in text
     np.testing.assert_allclose(out.data.qpos, ref.data.qpos, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(out.obs, ref.obs, rtol=1e-6, atol=1e-6)
