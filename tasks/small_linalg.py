@@ -6,8 +6,8 @@ matrix per env, with nv = 2 (cartpole) to 9 (walker, cheetah). On CUDA, JAX lowe
 cuSOLVER's batched ``potrf`` and cuBLAS's batched ``trsm``: each call launches several kernels
 (pointer arrays, copies, the factorisation) for matrices of a few numbers each. A GPU profile of one
 cartpole training iteration (``benchmarks/train_speed.py --profile``, H100, 2026-12-14) counted
-480 ``potrf`` and 960 ``trsm`` calls per iteration, about 14 ms of its 72 ms of kernel time, and
-33,722 kernel launches in all.
+480 ``potrf`` and 960 ``trsm`` calls per iteration, whose own kernels take about 6.4 ms of its
+72 ms of kernel time, among 33,722 kernel launches in all.
 
 `install` registers, for the ``cuda`` platform only, lowerings of ``cholesky_p`` and
 ``triangular_solve_p`` that write the factorisation and the substitutions out element by element
@@ -15,7 +15,7 @@ cartpole training iteration (``benchmarks/train_speed.py --profile``, H100, 2026
 `MAX_SIZE` wide, so XLA fuses them into a few kernels with the code around them. Larger or complex
 matrices keep JAX's own lowering. The arithmetic is the textbook algorithm's, so results agree
 with cuSOLVER's to rounding. As in JAX, a matrix that is not positive definite factorises to all
-NaN. Other platforms are not touched. `tasks.base` calls `install` on import when
+NaN. `tasks.base` calls `install` for CUDA (no other platform) on import when
 ``STMAX_SMALL_LINALG=1`` is in the environment (off by default until its GPU speed-up is measured).
 """
 
