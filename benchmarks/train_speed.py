@@ -52,13 +52,13 @@ import jax  # noqa: E402
 from _common import (  # noqa: E402
     RESULTS,
     device_slug,
+    finish,
     header,
     initial_states,
     measure,
     on_accelerator,
     parse_ints,
     parse_names,
-    table,
     task_rollout,
     write_json,
 )
@@ -313,13 +313,11 @@ def run_variants(args, variants: list[tuple[str, dict[str, str]]], argv: list[st
         for r in rows:
             r["variant"] = vname
             key = (r.get("task"), r.get("seeds"))
-            ms = r.get("overlap_ms") or r.get("loop_ms") or r.get("iteration_ms")
+            ms = _headline_ms(r)
             if vname == variants[0][0] and ms:
                 base[key] = r
             elif key in base and ms:
-                ref = (base[key].get("overlap_ms") or base[key].get("loop_ms")
-                       or base[key].get("iteration_ms"))
-                r["speedup"] = ref / ms
+                r["speedup"] = _headline_ms(base[key]) / ms
             payload["rows"].append(r)
             print(json.dumps({k: v for k, v in r.items() if not isinstance(v, dict)}), flush=True)
         print(f"variant {vname}: {time.perf_counter() - t0:.0f} s", flush=True)
@@ -330,9 +328,13 @@ def run_variants(args, variants: list[tuple[str, dict[str, str]]], argv: list[st
     return _finish(payload, out)
 
 
+def _headline_ms(row: dict[str, Any]) -> float | None:
+    """The row's time per iteration that variants are compared on: the overlapped loop, else the
+    plain loop, else the bare iteration (whichever was measured)."""
+    return row.get("overlap_ms") or row.get("loop_ms") or row.get("iteration_ms")
+
+
 def _finish(payload: dict[str, Any], out: pathlib.Path) -> int:
-    print()
-    print(table([_show(r) for r in payload["rows"] if "error" not in r], COLUMNS))
     for r in payload["rows"]:
         if r.get("profile", {}).get("top_kernels"):
             print(f"\nheaviest kernels, {r.get('variant', '')} {r['task']} seeds {r['seeds']} "
@@ -340,11 +342,9 @@ def _finish(payload: dict[str, Any], out: pathlib.Path) -> int:
             for k in r["profile"]["top_kernels"][:10]:
                 print(f"  {1e3 * k['s_per_iteration']:8.2f}  {k['calls_per_iteration']:7.0f}  "
                       f"{k['name'][:100]}")
-    errors = [r for r in payload["rows"] if "error" in r]
-    for r in errors:
-        print(f"ERROR {r.get('variant', '')} {r.get('task')} seeds {r.get('seeds')}: {r['error']}")
-    print(f"\nwrote {out}")
-    return 1 if errors else 0
+    shown = {"rows": [r if "error" in r else _show(r) for r in payload["rows"]]}
+    return finish(shown, COLUMNS, out,
+                  lambda r: f"{r.get('variant', '')} {r.get('task')} seeds {r.get('seeds')}")
 
 
 if __name__ == "__main__":
