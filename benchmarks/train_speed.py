@@ -11,8 +11,12 @@ For each task and number of vmapped seeds S (``--seeds``) it times, side by side
 * **loop**: ``--loop`` iterations with the metrics fetched to the host after each one (the host
   waits for the device, then the device for the host), per iteration; the host's share is
   ``loop - iteration``;
-* **overlap**: the same, one iteration behind, as `stmax_mjx.train.train` runs them: iteration
-  ``i + 1`` is dispatched before the metrics of ``i`` are fetched.
+* **chain**: ``--loop`` iterations, each fed the state of the one before, nothing fetched until
+  the end (``chain - iteration``: what evolving states cost; ``loop - chain``: what fetching does);
+* **overlap**: the same as loop, one iteration behind, as `stmax_mjx.train.train` runs them:
+  iteration ``i + 1`` is dispatched before the metrics of ``i`` are fetched;
+* **scan**: ``--loop`` iterations inside one jitted ``lax.scan`` (one dispatch for all, metrics
+  fetched once), per iteration: what one call per iteration costs.
 
 Speeds are env steps per second of all seeds, ``S x E x T / seconds``. ``--profile DIR`` also traces
 ``--loop`` overlapped iterations with ``jax.profiler`` and summarises the device planes: per iteration, the
@@ -69,7 +73,7 @@ from stmax_mjx.ppo import PPO  # noqa: E402
 from stmax_mjx.train import device_peak_bytes, enable_compile_cache  # noqa: E402
 from tasks import small_linalg  # noqa: E402
 
-PHASES = ("physics", "collect", "update", "iteration", "loop", "overlap")
+PHASES = ("physics", "collect", "update", "iteration", "chain", "loop", "overlap", "scan")
 COLUMNS = (
     ("variant", "variant", ""),
     ("task", "task", ""),
@@ -80,10 +84,13 @@ COLUMNS = (
     ("update_ms", "update ms", ".1f"),
     ("iteration_ms", "iteration ms", ".1f"),
     ("loop_ms", "loop ms/iter", ".1f"),
+    ("chain_ms", "chain ms/iter", ".1f"),
     ("overlap_ms", "overlap ms/iter", ".1f"),
+    ("scan_ms", "scan ms/iter", ".1f"),
     ("iteration_sps", "iteration env steps/s", ",.0f"),
     ("loop_sps", "loop env steps/s", ",.0f"),
     ("overlap_sps", "overlap env steps/s", ",.0f"),
+    ("scan_sps", "scan env steps/s", ",.0f"),
     ("speedup", "speed-up vs first variant", ".3f"),
     ("kernels_per_iteration", "kernels/iter", ",.0f"),
     ("busy_fraction", "device busy", ".2f"),
@@ -91,13 +98,16 @@ COLUMNS = (
 )
 
 
-def _loop(it, ts, n: int, overlap: bool = False) -> tuple[Any, float]:
+def _loop(it, ts, n: int, overlap: bool = False, fetch: bool = True) -> tuple[Any, float]:
     """``n`` iterations, the metrics fetched after each (``overlap``: one iteration behind, as
-    `stmax_mjx.train.train` does): seconds per iteration."""
+    `stmax_mjx.train.train` does; not ``fetch``: only the last state is waited for): seconds
+    per iteration."""
     t0 = time.perf_counter()
     pending = None
     for _ in range(n):
         ts, metrics = it(ts)
+        if not fetch:
+            continue
         if not overlap:
             jax.device_get(metrics)
             continue
@@ -106,6 +116,7 @@ def _loop(it, ts, n: int, overlap: bool = False) -> tuple[Any, float]:
         pending = metrics
     if pending is not None:
         jax.device_get(pending)
+    jax.block_until_ready(ts)
     return ts, (time.perf_counter() - t0) / n
 
 
@@ -177,25 +188,33 @@ def bench(name: str, seeds: int, envs: int | None, overrides: list[str], phases:
         if "update" in phases:
             _, batch, _ = collect(ts)
             fns["update"] = (jax.jit(jax.vmap(ppo.update)), (ts, batch))
-    if {"iteration", "loop", "overlap"} & set(phases):
+    if {"iteration", "chain", "loop", "overlap"} & set(phases):
         fns["iteration"] = (jax.jit(jax.vmap(ppo.iteration)), (ts,))
+    if "scan" in phases:
+        def scanned(ts):
+            return jax.lax.scan(lambda s, _: jax.vmap(ppo.iteration)(s), ts, None, length=loop)
+        fns["scan"] = (jax.jit(scanned), (ts,))
     compiled: dict[str, Any] = {}
     timed = measure(fns, repeats, compiled)  # compiled, warmed up, timed runs alternated
     row["compile_s"] = {label: t["compile_s"] for label, t in timed.items()}
     best = {label: t["best_s"] for label, t in timed.items()}
+    if "scan" in best:
+        best["scan"] /= loop  # per iteration
     for label, s in best.items():
         row[f"{label}_ms"] = 1e3 * s
-    if "iteration" in best:
-        row["iteration_sps"] = steps / best["iteration"]
+    for label in ("iteration", "scan"):
+        if label in best:
+            row[f"{label}_sps"] = steps / best[label]
     it = compiled.get("iteration")  # it donates nothing here, so ts can be reused
     state = ts
-    for phase, overlap in (("loop", False), ("overlap", True)):
+    for phase, overlap, fetch in (("chain", False, False), ("loop", False, True),
+                                  ("overlap", True, True)):
         if phase not in phases:
             continue
-        state, _ = _loop(it, state, 2, overlap)  # warm-up
+        state, _ = _loop(it, state, 2, overlap, fetch)  # warm-up
         per = float("inf")
         for _ in range(max(1, repeats // 2)):
-            state, s = _loop(it, state, loop, overlap)
+            state, s = _loop(it, state, loop, overlap, fetch)
             per = min(per, s)
         row.update({f"{phase}_ms": 1e3 * per, f"{phase}_sps": steps / per})
     if profile is not None and it is not None:

@@ -43,6 +43,7 @@ train:
   num_seeds: 1
   checkpoint_every: 50
   keep_checkpoints: 3
+  iterations_per_call: 1
 presets:
   # Small and sample-efficient, for a 2-core CPU: cartpole-balance reaches ~1000 in ~120k env steps.
   cpu:

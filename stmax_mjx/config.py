@@ -105,6 +105,11 @@ class TrainConfig:
     """Write a checkpoint every this many iterations (and after the last)."""
     keep_checkpoints: int = 3
     """How many checkpoints to keep (the newest)."""
+    iterations_per_call: int = 1
+    """Iterations run inside one jitted call (a ``lax.scan``); the host logs their metrics after
+    the call. More than 1 saves the host's per-call cost (dispatch, fetching metrics) on a GPU.
+    eval.every and checkpoint_every must be multiples of it; the run's iterations are rounded up
+    to one."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,7 +173,9 @@ class Config:
 
     @property
     def num_iterations(self) -> int:
-        return max(1, -(-self.train.total_env_steps // self.batch_size))
+        n = max(1, -(-self.train.total_env_steps // self.batch_size))
+        k = max(1, self.train.iterations_per_call)
+        return -(-n // k) * k
 
 
 # -- dict <-> dataclass with checking ----------------------------------------------------------
@@ -356,6 +363,7 @@ def validate(cfg: Config) -> None:
         "train.num_seeds": cfg.train.num_seeds,
         "train.checkpoint_every": cfg.train.checkpoint_every,
         "train.keep_checkpoints": cfg.train.keep_checkpoints,
+        "train.iterations_per_call": cfg.train.iterations_per_call,
         "ppo.learning_rate": cfg.ppo.learning_rate,
         "ppo.reward_scaling": cfg.ppo.reward_scaling,
         "network.min_std": cfg.network.min_std,
@@ -375,6 +383,12 @@ def validate(cfg: Config) -> None:
     for key, value in non_negative.items():
         if value < 0:
             raise ConfigError(f"{key}: must be >= 0, got {value}")
+    k = cfg.train.iterations_per_call
+    for key, value in (("eval.every", cfg.eval.every),
+                       ("train.checkpoint_every", cfg.train.checkpoint_every)):
+        if value % k:
+            raise ConfigError(f"{key}: must be a multiple of train.iterations_per_call = {k}, "
+                              f"got {value}")
     if cfg.eval.every and cfg.eval.num_envs < 1:
         raise ConfigError(f"eval.num_envs: must be >= 1 when evaluating, got {cfg.eval.num_envs}")
     for key in ("ppo.gamma", "ppo.gae_lambda"):

@@ -61,7 +61,16 @@ class Trainer:
         self.ppo = PPO(cfg)
         self.init = jax.jit(jax.vmap(self.ppo.init))
         donate = () if jax.default_backend() == "cpu" else (0,)  # CPU cannot donate buffers
-        self.iteration = jax.jit(jax.vmap(self.ppo.iteration), donate_argnums=donate)
+        self.per_call = k = cfg.train.iterations_per_call
+        one = jax.vmap(self.ppo.iteration)
+        if k > 1:  # metrics of the k iterations stacked on a leading axis
+            def many(ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+                return jax.lax.scan(lambda s, _: one(s), ts, None, length=k)
+            self.iteration = jax.jit(many, donate_argnums=donate)
+        else:
+            self.iteration = jax.jit(one, donate_argnums=donate)
+        """``state -> (state, metrics)``: `per_call` iterations of all seeds (metrics ``(seeds,)``,
+        or ``(per_call, seeds)`` when it is above 1)."""
         self._evaluate = jax.jit(jax.vmap(self.ppo.evaluate))
 
     def evaluate(self, ts: TrainState, keys: jax.Array) -> dict[str, np.ndarray]:
@@ -247,8 +256,11 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
     else:
         ts = trainer.init(seed_keys(cfg))
         start, prior_time = 0, 0.0
-    n_iter = cfg.num_iterations
-    end = n_iter if stop_after is None else min(n_iter, start + stop_after)
+    n_iter, k = cfg.num_iterations, trainer.per_call
+    if start % k:
+        raise RunError(f"{out}: checkpoint at iteration {start} is not a multiple of "
+                       f"train.iterations_per_call = {k}")
+    end = n_iter if stop_after is None else min(n_iter, start + -(-stop_after // k) * k)
     steps_per_iter = cfg.batch_size
     bar = _progress(progress, n_iter * steps_per_iter, start * steps_per_iter, cfg.task)
     last_eval: float | None = None
@@ -263,20 +275,26 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
     pending = None
 
     def finish(it: int, metrics: dict[str, jax.Array]) -> None:
+        """Log the call that ended with iteration ``it``."""
         nonlocal compile_time, steady_time, t_mark, last_eval
-        metrics = _mean_over_seeds(jax.device_get(metrics))
+        fetched = jax.device_get(metrics)
         now = time.perf_counter()
         dt, t_mark = now - t_mark, now
         if compile_time is None:
             compile_time = dt
         else:
             steady_time += dt
-        record = {"kind": "train", "iteration": it, "env_steps": it * steps_per_iter,
-                  "time": prior_time + now - t0,
-                  "sps": steps_per_iter * cfg.train.num_seeds / dt, **metrics}
-        log.write(record)
+        per_iter = [fetched] if k == 1 else [{n: v[j] for n, v in fetched.items()}
+                                             for j in range(k)]
+        for j, m in enumerate(per_iter):
+            metrics = _mean_over_seeds(m)
+            i = it - k + 1 + j
+            record = {"kind": "train", "iteration": i, "env_steps": i * steps_per_iter,
+                      "time": prior_time + now - t0,
+                      "sps": k * steps_per_iter * cfg.train.num_seeds / dt, **metrics}
+            log.write(record)
         if bar is not None:
-            bar.update(steps_per_iter)
+            bar.update(k * steps_per_iter)
             post = {"sps": f"{record['sps']:.3g}"}
             if metrics.get("train_return") is not None:
                 post["train"] = f"{metrics['train_return']:.1f}"
@@ -284,7 +302,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
                 post["eval"] = f"{last_eval:.1f}"
             bar.set_postfix(post, refresh=False)
 
-    for it in range(start + 1, end + 1):
+    for it in range(start + k, end + 1, k):  # `it`: the last iteration of the call
         ts, metrics = trainer.iteration(ts)
         if pending is not None:
             finish(*pending)
@@ -314,9 +332,9 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
     summary = {
         "task": cfg.task, "iterations": end, "env_steps_per_seed": end * steps_per_iter,
         "num_seeds": cfg.train.num_seeds, "wall_time_s": wall,
-        "first_iteration_s": compile_time,
-        "steps_per_s": (done_iters - 1) * steps_per_iter * cfg.train.num_seeds / steady_time
-        if done_iters > 1 and steady_time > 0 else None,
+        "first_call_s": compile_time,
+        "steps_per_s": (done_iters - k) * steps_per_iter * cfg.train.num_seeds / steady_time
+        if done_iters > k and steady_time > 0 else None,
         "device": jax.devices()[0].device_kind, "peak_device_bytes": device_peak_bytes(),
         "complete": end == n_iter,
     }

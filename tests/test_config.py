@@ -63,10 +63,22 @@ def test_cpu_preset_is_smaller():
     (["task=cartpole-flip"], r"unknown task 'cartpole-flip'; known tasks: acrobot-swingup"),
     (["ppo=3"], r"ppo: expected a mapping"),
     (["novalue"], r"expected key=value"),
+    (["train.iterations_per_call=0"], r"train\.iterations_per_call: must be > 0"),
+    (["train.iterations_per_call=4", "eval.every=50"],
+     r"eval\.every: must be a multiple of train\.iterations_per_call = 4, got 50"),
+    (["train.iterations_per_call=5", "eval.every=0", "train.checkpoint_every=12"],
+     r"train\.checkpoint_every: must be a multiple of train\.iterations_per_call = 5, got 12"),
 ])
 def test_bad_values_are_errors_naming_the_key(overrides, match):
     with pytest.raises(ConfigError, match=match):
         config.load("cartpole-balance", overrides=overrides, preset="none")
+
+
+def test_iterations_rounded_up_to_whole_calls():
+    cfg = config.load("cartpole-balance", preset="none", overrides=[
+        "env.num_envs=8", "ppo.num_steps=8", "train.total_env_steps=640",   # 10 iterations
+        "train.iterations_per_call=4", "eval.every=4", "train.checkpoint_every=4"])
+    assert cfg.num_iterations == 12
 
 
 def test_set_overrides_and_lists():

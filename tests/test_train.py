@@ -59,6 +59,26 @@ def test_resume_reproduces_uninterrupted_run(full_run, tmp_path):
     np.testing.assert_allclose(ev_got, ev_want, rtol=1e-6)
 
 
+def test_iterations_per_call_logs_the_same_run(full_run, tmp_path):
+    """Two iterations per jitted call (a scan) train and log what one per call does."""
+    out = tmp_path / "scanned"
+    summary = train.train(_cfg(["train.iterations_per_call=2"]), out, progress=False)
+    assert summary["complete"] and summary["iterations"] == 6
+    keys = ["loss", "pg_loss", "v_loss", "entropy", "approx_kl", "reward_mean", "grad_norm"]
+    want, got = _train_rows(full_run), _train_rows(out)
+    assert [r["iteration"] for r in got] == [1, 2, 3, 4, 5, 6]
+    for a, b in zip(want, got, strict=True):
+        for k in keys:
+            np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-7,
+                                       err_msg=f"iteration {a['iteration']} {k}")
+    ev = [(r["iteration"], r["mode"], r["return_mean"])
+          for r in train.read_metrics(out) if r["kind"] == "eval"]
+    ev_want = [(r["iteration"], r["mode"], r["return_mean"])
+               for r in train.read_metrics(full_run) if r["kind"] == "eval"]
+    assert [e[:2] for e in ev] == [e[:2] for e in ev_want]
+    np.testing.assert_allclose([e[2] for e in ev], [e[2] for e in ev_want], rtol=1e-5)
+
+
 def test_refuses_existing_run_dir_unless_forced(full_run, tmp_path, capsys):
     before = (full_run / "metrics.jsonl").read_text()
     rc = cli.main(["train", "cartpole-balance", "--out", str(full_run), "--no-progress"])
