@@ -20,6 +20,7 @@ import pathlib
 import shutil
 import sys
 import time
+from concurrent import futures
 from typing import Any
 
 import jax
@@ -72,11 +73,30 @@ class Trainer:
         """``state -> (state, metrics)``: `per_call` iterations of all seeds (metrics ``(seeds,)``,
         or ``(per_call, seeds)`` when it is above 1)."""
         self._evaluate = jax.jit(jax.vmap(self.ppo.evaluate))
+        self._compiled: dict[str, futures.Future] = {}
+
+    def compile_in_background(self) -> None:
+        """Start compiling the iteration and the evaluation, each in its own thread, from abstract
+        shapes; `run_iteration` and `evaluate` wait for them and then run what they compiled.
+        The two compile side by side and while the host prepares the run (the first evaluation's
+        compile then no longer stalls training). Idempotent."""
+        if self._compiled:
+            return
+        pool = futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="stmax-compile")
+        for name, fn, args in self._lowerings()[1:]:
+            self._compiled[name] = pool.submit(lambda fn=fn, args=args: fn.lower(*args).compile())
+        pool.shutdown(wait=False)
+
+    def run_iteration(self, ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+        """`iteration`, through the background compile if one was started."""
+        f = self._compiled.get("iteration")
+        return f.result()(ts) if f is not None else self.iteration(ts)
 
     def evaluate(self, ts: TrainState, keys: jax.Array) -> dict[str, np.ndarray]:
         """``{mode: returns (seeds, eval.num_envs)}`` for the modes ``mean`` and ``sample``;
         ``keys``: one per seed, `eval_keys` of the run's config."""
-        out = self._evaluate(ts, keys)
+        f = self._compiled.get("evaluate")
+        out = f.result()(ts, keys) if f is not None else self._evaluate(ts, keys)
         return {m: np.asarray(out[m]) for m in EVAL_MODES}
 
     @classmethod
@@ -93,15 +113,19 @@ class Trainer:
         (nothing runs); seconds of each. With a persistent compilation cache on
         (`enable_compile_cache`), a later process training the same config loads them from
         there instead of compiling."""
-        ts = self.template()
         seconds = {}
-        for name, fn, args in (("init", self.init, (seed_keys(self.cfg),)),
-                               ("iteration", self.iteration, (ts,)),
-                               ("evaluate", self._evaluate, (ts, eval_keys(self.cfg, 0)))):
+        for name, fn, args in self._lowerings():
             t0 = time.perf_counter()
             fn.lower(*args).compile()
             seconds[name] = time.perf_counter() - t0
         return seconds
+
+    def _lowerings(self) -> list[tuple[str, Any, tuple]]:
+        """(name, jitted function, abstract arguments) of init, iteration and evaluate."""
+        ts = self.template()
+        return [("init", self.init, (seed_keys(self.cfg),)),
+                ("iteration", self.iteration, (ts,)),
+                ("evaluate", self._evaluate, (ts, eval_keys(self.cfg, 0)))]
 
     def template(self) -> TrainState:
         """A state of the right structure (for restoring checkpoints), without computing it."""
@@ -243,6 +267,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
         prepare_run_dir(out, force)
         (out / "config.yaml").write_text(config.dump(cfg))
     trainer = Trainer.for_config(cfg)
+    trainer.compile_in_background()
     log = MetricsLog(out)
     ckpt_dir = out / "checkpoints"
     meta = {"task": cfg.task, "num_seeds": cfg.train.num_seeds, "num_envs": cfg.env.num_envs}
@@ -303,7 +328,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
             bar.set_postfix(post, refresh=False)
 
     for it in range(start + k, end + 1, k):  # `it`: the last iteration of the call
-        ts, metrics = trainer.iteration(ts)
+        ts, metrics = trainer.run_iteration(ts)
         if pending is not None:
             finish(*pending)
         pending = (it, metrics)
