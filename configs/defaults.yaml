@@ -66,3 +66,5 @@ presets:
     train:
       total_env_steps: 1000000
       checkpoint_every: 20
+      # One dispatch per 10 iterations: ~28% more env steps/s on a 2-core CPU (docs/benchmarks.md).
+      iterations_per_call: 10
