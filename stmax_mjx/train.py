@@ -62,16 +62,16 @@ class Trainer:
         self.ppo = PPO(cfg)
         self.init = jax.jit(jax.vmap(self.ppo.init))
         donate = () if jax.default_backend() == "cpu" else (0,)  # CPU cannot donate buffers
+        # `iteration`: state -> (state, metrics), `per_call` iterations of all seeds; metrics are
+        # (seeds,), or (per_call, seeds) when it is above 1 (a scan).
         self.per_call = k = cfg.train.iterations_per_call
         one = jax.vmap(self.ppo.iteration)
-        if k > 1:  # metrics of the k iterations stacked on a leading axis
+        if k > 1:
             def many(ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
                 return jax.lax.scan(lambda s, _: one(s), ts, None, length=k)
             self.iteration = jax.jit(many, donate_argnums=donate)
         else:
             self.iteration = jax.jit(one, donate_argnums=donate)
-        """``state -> (state, metrics)``: `per_call` iterations of all seeds (metrics ``(seeds,)``,
-        or ``(per_call, seeds)`` when it is above 1)."""
         self._evaluate = jax.jit(jax.vmap(self.ppo.evaluate))
         self._compiled: dict[str, futures.Future] = {}
 
@@ -315,7 +315,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
             metrics = _mean_over_seeds(m)
             i = it - k + 1 + j
             record = {"kind": "train", "iteration": i, "env_steps": i * steps_per_iter,
-                      "time": prior_time + now - t0,
+                      "time": prior_time + now - t0 - dt * (k - 1 - j) / k,  # spread over the call
                       "sps": k * steps_per_iter * cfg.train.num_seeds / dt, **metrics}
             log.write(record)
         if bar is not None:
