@@ -83,8 +83,9 @@ class Trainer:
         if self._compiled:
             return
         pool = futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="stmax-compile")
-        for name, fn, args in self._lowerings()[1:]:
-            self._compiled[name] = pool.submit(lambda fn=fn, args=args: fn.lower(*args).compile())
+        for name, fn, args in self._lowerings():
+            if name != "init":  # init runs once, right away
+                self._compiled[name] = pool.submit(lambda fn=fn, a=args: fn.lower(*a).compile())
         pool.shutdown(wait=False)
 
     def run_iteration(self, ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
