@@ -75,16 +75,17 @@ class Trainer:
         self._evaluate = jax.jit(jax.vmap(self.ppo.evaluate))
         self._compiled: dict[str, futures.Future] = {}
 
-    def compile_in_background(self) -> None:
-        """Start compiling the iteration and the evaluation, each in its own thread, from abstract
-        shapes; `run_iteration` and `evaluate` wait for them and then run what they compiled.
-        The two compile side by side and while the host prepares the run (the first evaluation's
-        compile then no longer stalls training). Idempotent."""
+    def compile_in_background(self, evaluate: bool = True) -> None:
+        """Start compiling the iteration and (with ``evaluate``) the evaluation, each in its own
+        thread, from abstract shapes; `run_iteration` and `evaluate` wait for them and then run
+        what they compiled. The two compile side by side and while the host prepares the run (the
+        first evaluation's compile then no longer stalls training). Idempotent."""
         if self._compiled:
             return
+        wanted = {"iteration", "evaluate"} if evaluate else {"iteration"}  # init runs right away
         pool = futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="stmax-compile")
         for name, fn, args in self._lowerings():
-            if name != "init":  # init runs once, right away
+            if name in wanted:
                 self._compiled[name] = pool.submit(lambda fn=fn, a=args: fn.lower(*a).compile())
         pool.shutdown(wait=False)
 
@@ -268,7 +269,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
         prepare_run_dir(out, force)
         (out / "config.yaml").write_text(config.dump(cfg))
     trainer = Trainer.for_config(cfg)
-    trainer.compile_in_background()
+    trainer.compile_in_background(evaluate=bool(cfg.eval.every))  # every=0: no evaluation
     log = MetricsLog(out)
     ckpt_dir = out / "checkpoints"
     meta = {"task": cfg.task, "num_seeds": cfg.train.num_seeds, "num_envs": cfg.env.num_envs}

@@ -1,11 +1,23 @@
-"""Test configuration: JAX's persistent compilation cache (tests only; the library sets no flags)."""
+"""Test configuration (tests only; the library sets no flags): JAX's persistent compilation cache,
+and XLA:CPU compiling with less optimisation.
+
+Compiling dominates the suite's time on a 2-core CPU (an MJX step is about 10 s to compile, its run
+milliseconds). ``--xla_backend_optimization_level=0`` (LLVM at -O0) and the older loop emitters
+(``--xla_cpu_use_fusion_emitters=false``) compile a cartpole rollout in 6.5 s instead of 11 s on
+this machine, and run it about 1.3x slower. Arithmetic stays IEEE float32 either way (XLA:CPU's
+fast math is off by default); results differ from the optimised build's in the last bits only.
+"""
 
 from __future__ import annotations
 
 import os
 import pathlib
 
-import jax
+# Before JAX creates its CPU client (importing jax does not).
+_FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
+
+import jax  # noqa: E402
 import pytest
 
 _DEFAULT = pathlib.Path(__file__).parents[1] / ".jax_cache"

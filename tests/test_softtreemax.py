@@ -262,10 +262,12 @@ def test_correction_term_is_zero_at_the_acting_parameters():
     B, K = ppo.cfg.batch_size, 3
     assert mb["tree"].candidates.shape == (B, K, 1) and mb["tree"].leaf_obs.shape == (B, 6, 3)
     logp = jax.jit(_log_prob_fn(ppo))(ts.params, mb)
-    # Equal to float32 rounding (measured: at most 1 ulp, 1.2e-7): acting evaluates the proposal on
-    # K broadcast copies of each observation and the leaf score on (E, L, D) leaves, the loss on
-    # (B, D) and (B, L, D), and XLA need not round those batch shapes alike.
-    np.testing.assert_allclose(logp, mb["log_prob"], rtol=0, atol=3e-7)
+    # Equal to float32 rounding: acting evaluates the proposal on K broadcast copies of each
+    # observation and the leaf score on (E, L, D) leaves, the loss on (B, D) and (B, L, D), and XLA
+    # need not round those batch shapes alike (measured: 1.2e-7 with XLA:CPU's default
+    # optimisation, 4.8e-7 with the suite's unoptimised build, tests/conftest.py; log-probabilities
+    # near -1, where one float32 ulp is 1.2e-7). A wrong correction term is off by far more.
+    np.testing.assert_allclose(logp, mb["log_prob"], rtol=0, atol=1e-6)
     _, metrics = jax.jit(ppo.loss)(ts.params, mb)
     assert abs(float(metrics["approx_kl"])) < 1e-10
     assert float(metrics["clip_frac"]) == 0.0
