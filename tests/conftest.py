@@ -18,7 +18,7 @@ _FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitter
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
 
 import jax  # noqa: E402
-import pytest
+import pytest  # noqa: E402
 
 _DEFAULT = pathlib.Path(__file__).parents[1] / ".jax_cache"
 _CACHE = pathlib.Path(os.environ.get("STMAX_TEST_JAX_CACHE", _DEFAULT))
