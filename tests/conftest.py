@@ -3,7 +3,7 @@ and XLA:CPU compiling with less optimisation.
 
 Compiling dominates the suite's time on a 2-core CPU (an MJX step is about 10 s to compile, its run
 milliseconds). ``--xla_backend_optimization_level=0`` (LLVM at -O0) and the older loop emitters
-(``--xla_cpu_use_fusion_emitters=false``) compile a cartpole rollout in 6.5 s instead of 11 s on
+(``--xla_cpu_use_fusion_emitters=false``) compile a cartpole rollout in 6.5 s instead of 11.8 s on
 this machine, and run it about 1.3x slower. Arithmetic stays IEEE float32 either way (XLA:CPU's
 fast math is off by default); results differ from the optimised build's in the last bits only.
 """

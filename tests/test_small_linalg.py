@@ -52,7 +52,7 @@ def test_triangular_solve_matches_lax(n):
 
 def test_mjx_step_through_small_lowerings():
     task = tasks.load("cartpole-swingup")
-    states = jax.jit(jax.vmap(task.reset))(jax.random.split(jax.random.key(0), 4))  # eager: 30 s
+    states = jax.jit(jax.vmap(task.reset))(jax.random.split(jax.random.key(0), 4))  # eager: ~30 s op by op
     actions = jnp.linspace(-1.0, 1.0, 4)[:, None]
 
     def roll(s):
