@@ -293,17 +293,15 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
     last_eval: float | None = None
     compile_time = None
     steady_time = 0.0
-    # The host runs one iteration behind the device: iteration `it` is dispatched before the
-    # metrics of `it - 1` are fetched and logged, so the device never waits on the host's
-    # bookkeeping. Evaluation and checkpoints need the state after `it`, so before them the
-    # pipeline drains. An iteration's seconds are from the previous one's metrics (or the end of
-    # host work) to its own.
+    # Each call's metrics are fetched before the next call is dispatched, and a call's seconds run
+    # from the previous fetch (or the end of host work) to its own. Running the host one call
+    # behind gained 1% on a GPU (docs/benchmarks.md, "Training iteration"), where dispatch blocks
+    # until the call is nearly done, and there it mis-timed the calls around an evaluation.
     t_mark = time.perf_counter()
-    pending = None
 
     def finish(it: int, metrics: dict[str, jax.Array]) -> None:
         """Log the call that ended with iteration ``it``."""
-        nonlocal compile_time, steady_time, t_mark, last_eval
+        nonlocal compile_time, steady_time, t_mark
         fetched = jax.device_get(metrics)
         now = time.perf_counter()
         dt, t_mark = now - t_mark, now
@@ -331,15 +329,11 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
 
     for it in range(start + k, end + 1, k):  # `it`: the last iteration of the call
         ts, metrics = trainer.run_iteration(ts)
-        if pending is not None:
-            finish(*pending)
-        pending = (it, metrics)
+        finish(it, metrics)
         do_eval = bool(cfg.eval.every) and (it % cfg.eval.every == 0 or it == n_iter)
         do_ckpt = it % cfg.train.checkpoint_every == 0 or it == end
         if not (do_eval or do_ckpt):
             continue
-        finish(*pending)
-        pending = None
         env_steps = it * steps_per_iter
         elapsed = prior_time + time.perf_counter() - t0
         if do_eval:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import time
 
+import jax
 import numpy as np
 import pytest
 
@@ -77,6 +79,29 @@ def test_iterations_per_call_logs_the_same_run(full_run, tmp_path):
                for r in train.read_metrics(full_run) if r["kind"] == "eval"]
     assert [e[:2] for e in ev] == [e[:2] for e in ev_want]
     np.testing.assert_allclose([e[2] for e in ev], [e[2] for e in ev_want], rtol=1e-5)
+
+
+def test_call_seconds_are_shared_when_dispatch_blocks(tmp_path, monkeypatch):
+    """On a GPU, dispatching a call can block until it is nearly done. Simulated here by a
+    dispatch that blocks for 0.2 s: every call then takes about 0.2 s, and the logged speeds must
+    say so. (With the host one call behind, the call before each evaluation came out at ~30x its
+    real speed in a GPU run of 2026-12-15.)"""
+    run_iteration = train.Trainer.run_iteration
+
+    def blocking(self, ts):
+        out = jax.block_until_ready(run_iteration(self, ts))
+        time.sleep(0.2)
+        return out
+
+    monkeypatch.setattr(train.Trainer, "run_iteration", blocking)
+    cfg = _cfg(["eval.every=3", "train.checkpoint_every=3"])
+    summary = train.train(cfg, tmp_path / "run", progress=False)
+    call_s = [cfg.batch_size * cfg.train.num_seeds / r["sps"] for r in _train_rows(tmp_path / "run")]
+    assert len(call_s) == 6
+    np.testing.assert_allclose(call_s[1:], 0.2, rtol=0.5)  # the first call also compiles
+    steady = sum(call_s[1:])
+    np.testing.assert_allclose(summary["steps_per_s"], 5 * cfg.batch_size * cfg.train.num_seeds / steady,
+                               rtol=1e-6)
 
 
 def test_refuses_existing_run_dir_unless_forced(full_run, tmp_path, capsys):
