@@ -14,7 +14,7 @@ For each task and number of vmapped seeds S (``--seeds``) it times, side by side
 * **chain**: ``--loop`` iterations, each fed the state of the one before, nothing fetched until
   the end (``chain - iteration``: what evolving states cost; ``loop - chain``: what fetching does);
 * **overlap**: the same as loop, one iteration behind (how `stmax_mjx.train.train` ran them from
-  2026-12-14 16:10 to 2026-12-15 01:50 UTC): iteration ``i + 1`` is dispatched before the metrics
+  2026-12-14 16:10 to 2026-12-15 01:45 UTC): iteration ``i + 1`` is dispatched before the metrics
   of ``i`` are fetched;
 * **scan**: ``--loop`` iterations inside one jitted ``lax.scan`` (one dispatch for all, metrics
   fetched once), per iteration: what one call per iteration costs.
