@@ -81,7 +81,7 @@ def test_iterations_per_call_logs_the_same_run(full_run, tmp_path):
     np.testing.assert_allclose([e[2] for e in ev], [e[2] for e in ev_want], rtol=1e-5)
 
 
-def test_call_seconds_are_shared_when_dispatch_blocks(tmp_path, monkeypatch):
+def test_logged_speeds_hold_when_dispatch_blocks(tmp_path, monkeypatch):
     """On a GPU, dispatching a call can block until it is nearly done. Simulated here by a
     dispatch that blocks for 0.2 s: every call then takes about 0.2 s, and the logged speeds must
     say so. (With the host one call behind, the call before each evaluation came out at ~30x its
