@@ -15,8 +15,22 @@ cartpole training iteration (``benchmarks/train_speed.py --profile``, H100, 2026
 `MAX_SIZE` wide, so XLA fuses them into a few kernels with the code around them. Larger or complex
 matrices keep JAX's own lowering. The arithmetic is the textbook algorithm's, so results agree
 with cuSOLVER's to rounding. As in JAX, a matrix that is not positive definite factorises to all
-NaN. `tasks.base` calls `install` for CUDA (no other platform) on import when
-``STMAX_SMALL_LINALG=1`` is in the environment (off by default until its GPU speed-up is measured).
+NaN.
+
+On the CPU the same lowerings are on by default, for another reason: jaxlib's LAPACK Cholesky
+(``lapack_spotrf_ffi``, jaxlib 0.10.2) splits a large batch over XLA's intra-op thread pool
+(``ParallelBatchMap``) and waits for the pieces from inside that pool. When XLA runs two such
+factorisations at once on a 2-thread pool (a 2-core machine), both threads wait and the process
+hangs. Seen on a 2-core Intel Xeon (2026-12-15): ``python benchmarks/learning.py cheetah-run
+--depths 2 --branching 8,2,2 --seeds 5 --preset cpu`` (64 envs x 5 seeds x 16 leaves per level)
+hung in its first training call in all three tries, one of them with
+``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false``: both ``tf_XLAEigen`` threads were in
+``CholeskyFactorization`` -> ``ParallelBatchMap`` -> ``BlockingCounter::Wait``. With these
+lowerings the same run trains. Without a LAPACK call there is nothing to wait on.
+
+`tasks.base` calls `install_from_env` on import: ``cpu`` unless ``STMAX_SMALL_LINALG=0``, and
+``cuda`` too when ``STMAX_SMALL_LINALG=1`` (off by default there until its GPU speed-up is
+measured).
 """
 
 from __future__ import annotations
@@ -123,8 +137,13 @@ def install(platform: str = "cuda") -> bool:
 
 
 def install_from_env() -> bool:
-    """`install` for ``cuda`` if ``STMAX_SMALL_LINALG=1`` is set."""
-    return os.environ.get("STMAX_SMALL_LINALG", "0") == "1" and install("cuda")
+    """`install` for ``cpu`` unless ``STMAX_SMALL_LINALG=0``, and for ``cuda`` as well if
+    ``STMAX_SMALL_LINALG=1``. Returns whether every requested platform has them."""
+    flag = os.environ.get("STMAX_SMALL_LINALG", "")
+    ok = install("cpu") if flag != "0" else True
+    if flag == "1":
+        ok = install("cuda") and ok
+    return ok
 
 
 def installed(platform: str = "cuda") -> bool:

@@ -1,7 +1,8 @@
 """tasks.small_linalg against NumPy / JAX's own linear algebra, and inside MJX's cartpole step.
 
-The lowerings are registered for CUDA in use; here they are registered for the CPU inside one test
-(and removed after it) to check that MJX's step gives the same physics through them.
+On the CPU the lowerings are in place by default (`tasks.base` installs them: jaxlib's LAPACK
+Cholesky can deadlock a 2-core machine); the MJX test removes them for its reference, puts them back,
+and checks that MJX's step gives the same physics through them.
 """
 
 import itertools
@@ -50,6 +51,17 @@ def test_triangular_solve_matches_lax(n):
         np.testing.assert_allclose(got, want, rtol=2e-4, atol=2e-4, err_msg=str(kw))
 
 
+def test_cpu_has_small_lowerings_by_default():
+    """`tasks.base`'s import put them in place (unless STMAX_SMALL_LINALG=0 is set)."""
+    import os
+
+    if os.environ.get("STMAX_SMALL_LINALG") == "0":
+        pytest.skip("STMAX_SMALL_LINALG=0")
+    assert small_linalg.installed("cpu")
+    text = jax.jit(jnp.linalg.cholesky).lower(jnp.eye(3)[None].repeat(4, 0)).as_text()
+    assert "potrf" not in text
+
+
 def test_mjx_step_through_small_lowerings():
     task = tasks.load("cartpole-swingup")
     states = jax.jit(jax.vmap(task.reset))(jax.random.split(jax.random.key(0), 4))  # eager: ~30 s op by op
@@ -59,18 +71,23 @@ def test_mjx_step_through_small_lowerings():
         step = jax.vmap(task.step)
         return jax.lax.scan(lambda s, _: (step(s, actions), None), s, length=5)[0]
 
-    ref_fn = jax.jit(roll)
-    assert "potrf" in ref_fn.lower(states).as_text()
-    ref = ref_fn(states)
-    assert small_linalg.install("cpu") and small_linalg.installed("cpu")
+    was_installed = small_linalg.installed("cpu")
+    small_linalg.uninstall("cpu")
     try:
+        ref_fn = jax.jit(roll)
+        assert "potrf" in ref_fn.lower(states).as_text()  # JAX's own rules
+        ref = ref_fn(states)
+        assert small_linalg.install("cpu") and small_linalg.installed("cpu")
         fn = jax.jit(lambda s: roll(s))  # a new function: lowered with the new rules
         text = fn.lower(states).as_text()
         out = fn(states)
-    finally:
         small_linalg.uninstall("cpu")
-    assert not small_linalg.installed("cpu")
-    assert "potrf" in jax.jit(lambda s: roll(s)).lower(states).as_text()  # JAX's own rules again
+        assert not small_linalg.installed("cpu")
+        assert "potrf" in jax.jit(lambda s: roll(s)).lower(states).as_text()  # JAX's own rules again
+    finally:
+        if was_installed:
+            small_linalg.install("cpu")
+    assert small_linalg.installed("cpu") == was_installed
     assert "potrf" not in text and "trsm" not in text
     np.testing.assert_allclose(out.data.qpos, ref.data.qpos, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(out.obs, ref.obs, rtol=1e-6, atol=1e-6)
