@@ -6,6 +6,7 @@ and checks that MJX's step gives the same physics through them.
 """
 
 import itertools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -53,8 +54,6 @@ def test_triangular_solve_matches_lax(n):
 
 def test_cpu_has_small_lowerings_by_default():
     """`tasks.base`'s import put them in place (unless STMAX_SMALL_LINALG=0 is set)."""
-    import os
-
     if os.environ.get("STMAX_SMALL_LINALG") == "0":
         pytest.skip("STMAX_SMALL_LINALG=0")
     assert small_linalg.installed("cpu")
