@@ -16,8 +16,11 @@ memory), writes ``DIR/learning.json`` and, per task, ``DIR/learning-<task>-steps
 
 Results of each run are on disk as they come (``metrics.jsonl`` per iteration), so an interrupted
 benchmark keeps what it measured: ``--report`` trains nothing and tabulates every run directory in
-``DIR``, a run cut short included (marked ``partial``). A run directory that already holds a complete
-run is reused, not retrained (``--force`` retrains).
+``DIR``, a run cut short included (marked ``partial``). Running the same command again goes on where
+it stopped: a complete run is reused, a run cut short after a checkpoint is resumed from it (marked
+``resumed`` in the table: its wall-clock then counts a second compile), and a run directory where
+nothing was measured yet is trained. A run directory that holds another config, or results but no
+checkpoint, is an error before anything trains; ``--force`` retrains every run from scratch.
 
 Compilation (tens of seconds per run, more with a tree) can be taken off the runs' wall-clock:
 ``--compile-cache DIR`` keeps compiled functions in JAX's persistent compilation cache, and
@@ -41,7 +44,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 from _common import Precompiler  # noqa: E402
 
-from stmax_mjx import config, train  # noqa: E402
+from stmax_mjx import checkpoint, config, train  # noqa: E402
 from stmax_mjx.tree import TreeShape  # noqa: E402
 
 
@@ -80,6 +83,32 @@ def task_steps_per_decision(cfg: config.Config) -> int:
     return 1 + TreeShape(t.shape_branching(), t.behaviour, t.max_width).edges
 
 
+def plan(cfg: config.Config, run_dir: pathlib.Path, force: bool) -> str:
+    """What to do with ``run_dir`` for ``cfg``: ``"train"`` (new, nothing measured yet, or
+    ``force``), ``"reuse"`` (complete) or ``"resume"`` (cut short after a checkpoint). Raises
+    ValueError, naming the directory, where going on would lose results or mix configs."""
+    if force or not run_dir.exists() or (run_dir.is_dir() and not any(run_dir.iterdir())):
+        return "train"
+    try:
+        held = config.dump(train.load_run_config(run_dir))
+    except (train.RunError, config.ConfigError, OSError) as e:
+        raise ValueError(f"{run_dir} exists but is not a readable run ({e}); "
+                         "choose another --out or pass --force to retrain it") from None
+    if held != config.dump(cfg):
+        raise ValueError(f"{run_dir} holds a run with another config than this command's; "
+                         "choose another --out or pass --force to retrain it")
+    if (run_dir / "summary.json").is_file():
+        return "reuse"
+    if not train.read_metrics(run_dir):
+        return "train"
+    try:
+        checkpoint.find(run_dir / "checkpoints")
+    except checkpoint.CheckpointError:
+        raise ValueError(f"{run_dir} holds a run cut short before its first checkpoint; tabulate it "
+                         "with --report, or pass --force to retrain it") from None
+    return "resume"
+
+
 def partial_summary(run_dir: pathlib.Path, cfg: config.Config) -> dict:
     """What ``summary.json`` would say, from ``metrics.jsonl``, for a run cut short."""
     rows = [r for r in train.read_metrics(run_dir) if r["kind"] == "train"]
@@ -99,8 +128,9 @@ def result(run_dir: pathlib.Path, budgets: list[int]) -> dict:
     path = run_dir / "summary.json"
     summary = json.loads(path.read_text()) if path.is_file() else partial_summary(run_dir, cfg)
     c = curve(run_dir)
-    compiled = run_dir / "compile.json"
+    compiled, resumed = run_dir / "compile.json", run_dir / "resumed.json"
     return {"compile": json.loads(compiled.read_text()) if compiled.is_file() else None,
+            "resumed_from": json.loads(resumed.read_text()) if resumed.is_file() else [],
             "task": cfg.task, "depth": cfg.tree.depth, "variant": cfg.tree.variant if cfg.tree.depth else "",
             "branching": list(cfg.tree.shape_branching()), "seeds": cfg.train.num_seeds,
             "task_steps_per_decision": task_steps_per_decision(cfg), "run": run_dir.name,
@@ -184,9 +214,13 @@ def main(argv: list[str] | None = None) -> int:
                     for task in args.tasks for depth in depths]
         except (ValueError, config.ConfigError) as e:  # every config is checked before any training
             p.error(str(e))
-        out.mkdir(parents=True, exist_ok=True)
         runs = [(cfg, out / run_name(cfg)) for cfg in cfgs]
-        todo = [i for i, (_, d) in enumerate(runs) if args.force or not (d / "summary.json").is_file()]
+        try:  # every run directory is checked before any training too
+            actions = [plan(cfg, d, args.force) for cfg, d in runs]
+        except ValueError as e:
+            p.error(str(e))
+        out.mkdir(parents=True, exist_ok=True)
+        todo = [i for i, a in enumerate(actions) if a != "reuse"]
         pre = precompiler([runs[i][0] for i in todo], args) if args.precompile else None
         if args.compile_only:
             for j, i in enumerate(todo):
@@ -203,7 +237,15 @@ def main(argv: list[str] | None = None) -> int:
                         print(f"[learning] precompiled {run_dir.name}: {compiled}", file=sys.stderr)
                     print(f"[learning] {cfg.task} depth {cfg.tree.depth}: {args.seeds} seeds x "
                           f"{cfg.num_iterations * cfg.batch_size} env steps -> {run_dir}", file=sys.stderr)
-                    train.train(cfg, run_dir, force=True, progress=True)
+                    if actions[i] == "resume":
+                        start = checkpoint.read_meta(checkpoint.find(run_dir / "checkpoints"))["iteration"]
+                        print(f"[learning] resuming {run_dir} from iteration {start}", file=sys.stderr)
+                        path = run_dir / "resumed.json"
+                        held = json.loads(path.read_text()) if path.is_file() else []
+                        path.write_text(json.dumps([*held, int(start)]))
+                        train.train(cfg, run_dir, progress=True, resume=True)
+                    else:
+                        train.train(cfg, run_dir, force=True, progress=True)
                     if compiled and "error" not in compiled:
                         (run_dir / "compile.json").write_text(json.dumps(compiled, indent=2))
                 results.append(result(run_dir, budgets))
@@ -238,7 +280,8 @@ def print_table(results: list[dict], budgets: list[int]) -> None:
     for r in results:
         s, c = r["summary"], r["curve"]
         final = f"{c['mean'][-1]:.1f} ± {c['std'][-1]:.1f}" if c["mean"] else "-"
-        steps = f"{s['env_steps_per_seed']:.3g}" + ("" if s.get("complete", True) else " (partial)")
+        steps = (f"{s['env_steps_per_seed']:.3g}" + ("" if s.get("complete", True) else " (partial)")
+                 + (" (resumed)" if r.get("resumed_from") else ""))
         cells = [r["task"], str(r["depth"]), r["variant"] or "-", str(r["seeds"]), steps, final]
         for b in budgets:
             v = r["budgets"][str(b)]
