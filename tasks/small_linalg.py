@@ -26,7 +26,7 @@ hangs. Seen on a 2-core Intel Xeon (2026-12-15): ``python benchmarks/learning.py
 hung in its first training call in all three tries, one of them with
 ``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false``: both ``tf_XLAEigen`` threads were in
 ``CholeskyFactorization`` -> ``ParallelBatchMap`` -> ``BlockingCounter::Wait``. With these
-lowerings the same run got through that call, and a full 123k-step run of it finished (53 min).
+lowerings the same run got through that call, and a full 123k-step run of it finished (54 min).
 Without a LAPACK call there is nothing to wait on.
 
 `tasks.base` calls `install_from_env` on import: ``cpu`` unless ``STMAX_SMALL_LINALG=0``, and
