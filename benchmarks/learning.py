@@ -19,8 +19,9 @@ benchmark keeps what it measured: ``--report`` trains nothing and tabulates ever
 ``DIR``, a run cut short included (marked ``partial``). Running the same command again goes on where
 it stopped: a complete run is reused, a run cut short after a checkpoint is resumed from it (marked
 ``resumed`` in the table: its wall-clock then counts a second compile), and a run directory where
-nothing was measured yet is trained. A run directory that holds another config, or results but no
-checkpoint, is an error before anything trains; ``--force`` retrains every run from scratch.
+nothing was measured yet (at most a config, of any run, and empty logs) is trained. A run directory
+that holds anything else of another config, or results but no checkpoint, is an error before anything
+trains; ``--force`` retrains every run from scratch.
 
 Compilation (tens of seconds per run, more with a tree) can be taken off the runs' wall-clock:
 ``--compile-cache DIR`` keeps compiled functions in JAX's persistent compilation cache, and
@@ -83,11 +84,28 @@ def task_steps_per_decision(cfg: config.Config) -> int:
     return 1 + TreeShape(t.shape_branching(), t.behaviour, t.max_width).edges
 
 
+_UNMEASURED = {"config.yaml", "metrics.jsonl", "checkpoints"}  # what a run writes before its first result
+
+
+def nothing_measured(run_dir: pathlib.Path) -> bool:
+    """Whether ``run_dir`` holds no result: at most the config, an empty metrics log and an empty
+    checkpoint folder, which a run killed before its first iteration leaves (whatever its config)."""
+    if not run_dir.is_dir() or not {p.name for p in run_dir.iterdir()} <= _UNMEASURED:
+        return False
+    ckpts = run_dir / "checkpoints"
+    if ckpts.exists() and (not ckpts.is_dir() or any(ckpts.iterdir())):
+        return False
+    try:
+        return not train.read_metrics(run_dir)
+    except (ValueError, OSError):  # an unreadable log is kept for the user to look at
+        return False
+
+
 def plan(cfg: config.Config, run_dir: pathlib.Path, force: bool) -> str:
     """What to do with ``run_dir`` for ``cfg``: ``"train"`` (new, nothing measured yet, or
     ``force``), ``"reuse"`` (complete) or ``"resume"`` (cut short after a checkpoint). Raises
     ValueError, naming the directory, where going on would lose results or mix configs."""
-    if force or not run_dir.exists() or (run_dir.is_dir() and not any(run_dir.iterdir())):
+    if force or not run_dir.exists() or nothing_measured(run_dir):
         return "train"
     try:
         held = config.dump(train.load_run_config(run_dir))

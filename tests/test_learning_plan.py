@@ -46,6 +46,23 @@ def test_plan_goes_on_where_the_run_stopped(tmp_path):
     assert learning.plan(cfg, d, force=False) == "train"
     (d / "metrics.jsonl").write_text("")
     assert learning.plan(cfg, d, force=False) == "train"
+    (d / "checkpoints").mkdir()
+    assert learning.plan(_cfg(steps=8192), d, force=False) == "train"  # another config, nothing measured
+    (d / "config.yaml").write_text("not: [a config")
+    assert learning.plan(cfg, d, force=False) == "train"  # an unreadable config, nothing measured
+
+
+def test_plan_keeps_what_it_does_not_know(tmp_path):
+    """A folder of the run's name holding anything beyond a run's first files is not trained over."""
+    cfg = _cfg()
+    d = _run_dir(tmp_path, cfg)
+    (d / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="another config"):
+        learning.plan(_cfg(steps=8192), d, force=False)
+    (d / "notes.txt").unlink()
+    (d / "metrics.jsonl").write_text("{not json\n")
+    with pytest.raises(ValueError, match="another config"):
+        learning.plan(_cfg(steps=8192), d, force=False)
 
 
 @pytest.mark.parametrize("kind,expect", [
