@@ -344,7 +344,7 @@ class PPO:
             params, opt_state = carry
             grads, metrics = grad_fn(params, mb)
             updates, opt_state = self.optimizer.update(grads, opt_state, params)
-            metrics["grad_norm"] = optax.global_norm(grads)
+            metrics["grad_norm"] = optax.tree_utils.tree_norm(grads)
             return (optax.apply_updates(params, updates), opt_state), metrics
 
         def epoch(carry, k):

@@ -74,20 +74,31 @@ class Trainer:
             self.iteration = jax.jit(one, donate_argnums=donate)
         self._evaluate = jax.jit(jax.vmap(self.ppo.evaluate))
         self._compiled: dict[str, futures.Future] = {}
+        self.compile_seconds: dict[str, float] = {}  # of the background compiles, as they end
 
-    def compile_in_background(self, evaluate: bool = True) -> None:
+    def compile_in_background(self, evaluate: bool = True) -> bool:
         """Start compiling the iteration and (with ``evaluate``) the evaluation, each in its own
         thread, from abstract shapes; `run_iteration` and `evaluate` wait for them and then run
         what they compiled. The two compile side by side and while the host prepares the run (the
-        first evaluation's compile then no longer stalls training). Idempotent."""
+        first evaluation's compile then no longer stalls training). Each one's seconds (lowering
+        and compiling, or loading from the persistent cache) go into ``compile_seconds``.
+        Idempotent: returns whether this call started the compiles."""
         if self._compiled:
-            return
+            return False
         wanted = {"iteration", "evaluate"} if evaluate else {"iteration"}  # init runs right away
         pool = futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="stmax-compile")
+
+        def timed(name: str, fn: Any, args: tuple) -> Any:
+            t0 = time.perf_counter()
+            compiled = fn.lower(*args).compile()
+            self.compile_seconds[name] = time.perf_counter() - t0
+            return compiled
+
         for name, fn, args in self._lowerings():
             if name in wanted:
-                self._compiled[name] = pool.submit(lambda fn=fn, a=args: fn.lower(*a).compile())
+                self._compiled[name] = pool.submit(timed, name, fn, args)
         pool.shutdown(wait=False)
+        return True
 
     def run_iteration(self, ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
         """`iteration`, through the background compile if one was started."""
@@ -269,7 +280,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
         prepare_run_dir(out, force)
         (out / "config.yaml").write_text(config.dump(cfg))
     trainer = Trainer.for_config(cfg)
-    trainer.compile_in_background(evaluate=bool(cfg.eval.every))  # every=0: no evaluation
+    compiling = trainer.compile_in_background(evaluate=bool(cfg.eval.every))  # every=0: no evaluation
     log = MetricsLog(out)
     ckpt_dir = out / "checkpoints"
     meta = {"task": cfg.task, "num_seeds": cfg.train.num_seeds, "num_envs": cfg.env.num_envs}
@@ -353,7 +364,11 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
     summary = {
         "task": cfg.task, "iterations": end, "env_steps_per_seed": end * steps_per_iter,
         "num_seeds": cfg.train.num_seeds, "wall_time_s": wall,
+        # the first call's seconds from the end of init to its metrics: it waits for the rest of
+        # the background compile, which may have ended during init; `compile_s` gives each compile
+        # whole (empty where this process had compiled the config before)
         "first_call_s": compile_time,
+        "compile_s": dict(trainer.compile_seconds) if compiling else {},
         "steps_per_s": (done_iters - k) * steps_per_iter * cfg.train.num_seeds / steady_time
         if done_iters > k and steady_time > 0 else None,
         "device": jax.devices()[0].device_kind, "peak_device_bytes": device_peak_bytes(),

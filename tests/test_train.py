@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import pathlib
 import time
 
 import jax
@@ -64,8 +65,13 @@ def test_resume_reproduces_uninterrupted_run(full_run, tmp_path):
 def test_iterations_per_call_logs_the_same_run(full_run, tmp_path):
     """Two iterations per jitted call (a scan) train and log what one per call does."""
     out = tmp_path / "scanned"
-    summary = train.train(_cfg(["train.iterations_per_call=2"]), out, progress=False)
+    cfg = _cfg(["train.iterations_per_call=2"])  # compiled first here: its compiles are timed
+    summary = train.train(cfg, out, progress=False)
     assert summary["complete"] and summary["iterations"] == 6
+    assert set(summary["compile_s"]) == {"iteration", "evaluate"}
+    assert all(s > 0 for s in summary["compile_s"].values())
+    again = train.train(cfg, tmp_path / "again", progress=False)  # same process: nothing compiles
+    assert again["compile_s"] == {}
     keys = ["loss", "pg_loss", "v_loss", "entropy", "approx_kl", "reward_mean", "grad_norm"]
     want, got = _train_rows(full_run), _train_rows(out)
     assert [r["iteration"] for r in got] == [1, 2, 3, 4, 5, 6]
@@ -143,8 +149,12 @@ def test_interrupted_write_leaves_last_checkpoint_loadable(full_run, tmp_path, m
     state, _ = checkpoint.load(checkpoint.find(full_run / "checkpoints"), template)
     checkpoint.save(ck, 1, state, {"task": "cartpole-balance"})
 
-    def crash(*args, **kwargs):
-        raise KeyboardInterrupt  # killed between writing the temp file and renaming it
+    real_replace = os.replace
+
+    def crash(src, dst, *args, **kwargs):
+        if pathlib.Path(dst).parent == ck:  # only the checkpoint's rename; other threads' go on
+            raise KeyboardInterrupt  # killed between writing the temp file and renaming it
+        return real_replace(src, dst, *args, **kwargs)
 
     monkeypatch.setattr(os, "replace", crash)
     with pytest.raises(KeyboardInterrupt):
