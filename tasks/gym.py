@@ -189,6 +189,32 @@ class TaskEnv(_HoldsState, gymnasium.Env):
 # -- vector environment ----------------------------------------------------------------------------
 
 
+@jax.jit
+def _where_envs(mask: jax.Array, new: State, old: State) -> State:
+    """``new`` for the envs where the (E,) ``mask`` is set, ``old`` elsewhere."""
+
+    def pick(a: jax.Array, b: jax.Array) -> jax.Array:
+        return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
+
+    return jax.tree.map(pick, new, old)
+
+
+def _reset_mask(options: dict[str, Any] | None, num_envs: int) -> np.ndarray | None:
+    """``options["reset_mask"]``, checked as `gymnasium.vector.SyncVectorEnv` checks it, or None."""
+    if options is None or "reset_mask" not in options:
+        return None
+    mask = options["reset_mask"]
+    if not isinstance(mask, np.ndarray):
+        raise TypeError(f"`options['reset_mask']` must be a numpy array, got {type(mask)}")
+    if mask.shape != (num_envs,):
+        raise ValueError(f"`options['reset_mask']` must have shape `({num_envs},)`, got {mask.shape}")
+    if mask.dtype != np.bool_:
+        raise TypeError(f"`options['reset_mask']` must have `dtype=np.bool_`, got {mask.dtype}")
+    if not mask.any():
+        raise ValueError("`options['reset_mask']` must have at least one True value")
+    return mask.copy()
+
+
 class TaskVectorEnv(_HoldsState, VectorEnv):
     """``num_envs`` environments of a task as one `gymnasium.vector.VectorEnv` over `BatchedEnv`.
 
@@ -196,79 +222,148 @@ class TaskVectorEnv(_HoldsState, VectorEnv):
       task_name: a name from `tasks.names()`.
       num_envs: batch size.
       pool_size: `BatchedEnv`'s reset pool (default ``max(num_envs, 256)``).
+      autoreset_mode: `AutoresetMode.SAME_STEP` (default) or `AutoresetMode.NEXT_STEP` (or their
+        values ``"SameStep"``, ``"NextStep"``); ``metadata["autoreset_mode"]`` holds it.
+        ``DISABLED`` is refused: `BatchedEnv` restarts every ended episode inside its step.
 
-    Autoreset is *same-step*: ``step`` returns, for an env whose episode ended, the first
-    observation of its next episode; ``info["final_obs"]`` (present when some episode ended) is an
-    (E, obs_size) float32 array of the observations the step reached (for envs that did not end it
-    equals the returned observation) and ``info["_final_obs"]`` the (E,) mask of ended envs. Info
-    also carries ``"nonfinite"`` ((E,) bool: the physics of that env became non-finite this step and
-    it was reset) and ``"nonfinite_count"`` ((E,) int: non-finite resets of each env since
-    ``reset()``), each with its all-true ``_`` mask.
+    Every step, reset and info is what `gymnasium.vector.SyncVectorEnv` (same ``autoreset_mode``)
+    over ``num_envs`` `TaskEnv` returns, except that an ended episode restarts from the reset pool
+    instead of a fresh draw of the task's initial-state distribution:
+
+    - *same-step*: for an env whose episode ended, ``step`` returns the reward, ``terminated`` and
+      ``truncated`` of that last step but the first observation of the next episode; the reached
+      observation is in ``info["final_obs"]`` (an (E,) object array: an (obs_size,) float32 array
+      for each ended env, None for the others), the single env's step info in
+      ``info["final_info"]`` (``{"nonfinite": (E,) bool, "_nonfinite": ended}``), each with its mask
+      (``info["_final_obs"]``, ``info["_final_info"]``: the ended envs). Both keys are absent when
+      no episode ended.
+    - *next-step*: the step that ends an episode returns the reached observation; the next ``step``
+      of that env ignores its action and returns the first observation of the next episode, reward
+      0, ``terminated`` and ``truncated`` False.
+
+    Rewards are float64 ((E,), as `SyncVectorEnv` batches the single env's float), observations
+    float32. ``info["nonfinite"]`` ((E,) bool, mask ``info["_nonfinite"]`` all True) is the single
+    env's info of that step: for an env that was reset in the step (an ended one at same-step, a
+    resetting one at next-step) the reset's False.
+
+    Non-finite physics: the env's step is `TaskEnv`'s (``terminated`` True, reward 0, zero
+    observation, ``nonfinite`` True in that step's info), so at same-step it appears as
+    ``info["final_info"]["nonfinite"]`` of the ended env, at next-step as ``info["nonfinite"]`` of
+    the step that ended it; the env then restarts as after any other episode end.
+
+    ``reset(options={"reset_mask": m})`` resets only the envs where the (E,) bool array ``m`` is
+    set (fresh draws of the initial-state distribution) and returns the others' last observations;
+    ``reset`` takes one int ``seed`` (or None) for the whole batch.
     """
 
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
 
-    def __init__(self, task_name: str, num_envs: int, pool_size: int | None = None, **kwargs: Any):
+    def __init__(
+        self,
+        task_name: str,
+        num_envs: int,
+        pool_size: int | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
+        **kwargs: Any,
+    ):
         if kwargs.pop("render_mode", None) is not None:
             raise ValueError("TaskVectorEnv does not render; use TaskEnv")
         if kwargs:
             raise TypeError(f"unexpected arguments {sorted(kwargs)}")
+        modes = (AutoresetMode.SAME_STEP, AutoresetMode.NEXT_STEP)
+        try:
+            mode = AutoresetMode(autoreset_mode)
+        except ValueError:
+            mode = None
+        if mode not in modes:
+            raise ValueError(
+                f"autoreset_mode must be one of {[m.value for m in modes]}, got {autoreset_mode!r}"
+            )
+        self.autoreset_mode = mode
         self.task_name = task_name
         self.task = tasks.load(task_name)
         self.num_envs = int(num_envs)
         self.batched, self._reset_fn, self._step_fn = _batched_fns(
             task_name, self.num_envs, pool_size
         )
+        self.metadata = {**type(self).metadata, "autoreset_mode": mode}
         self.single_observation_space, self.single_action_space = _spaces(self.task)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.render_mode = None
         self._state: BatchState | None = None
-        self._nonfinite_count = np.zeros(self.num_envs, np.int64)
+        # The observations last returned, and (next-step) the envs whose next step is a reset.
+        self._obs = np.zeros(self.observation_space.shape, np.float32)
+        self._autoreset = np.zeros(self.num_envs, np.bool_)
+
+    @_HoldsState.state.setter
+    def state(self, value: BatchState) -> None:
+        self._state = value
+        self._obs = np.array(value.env.obs, np.float32)
+        self._autoreset[:] = False
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
+        mask = _reset_mask(options, self.num_envs)
+        old = self.state if mask is not None else None
         super().reset(seed=seed)
-        self._state = self._reset_fn(_seed_key(self.np_random))
-        self._nonfinite_count[:] = 0
-        return np.asarray(self._state.env.obs, np.float32), {}
+        fresh = self._reset_fn(_seed_key(self.np_random))
+        if mask is None:
+            self._state = fresh
+            self._obs = np.array(fresh.env.obs, np.float32)
+            self._autoreset[:] = False
+            everywhere = np.ones(self.num_envs, np.bool_)
+        else:
+            self._state = old.replace(env=_where_envs(jnp.asarray(mask), fresh.env, old.env))
+            self._obs[mask] = np.asarray(fresh.env.obs, np.float32)[mask]
+            self._autoreset[mask] = False
+            everywhere = mask
+        infos = {"nonfinite": np.zeros(self.num_envs, np.bool_), "_nonfinite": everywhere}
+        return self._obs.copy(), infos
 
     def step(
         self, actions: Any
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         actions = jnp.asarray(np.asarray(actions, np.float32).reshape(self.action_space.shape))
-        self._state, info = self._step_fn(self.state, actions)
-        obs, final_obs, reward, terminated, truncated, nonfinite = jax.device_get((
-            self._state.env.obs,
-            info.obs,
-            info.reward,
-            info.terminated,
-            info.truncated,
-            info.nonfinite,
-        ))
-        terminated = np.asarray(terminated, np.bool_)
-        truncated = np.asarray(truncated, np.bool_)
-        nonfinite = np.asarray(nonfinite, np.bool_)
-        self._nonfinite_count += nonfinite
-        everywhere = np.ones(self.num_envs, np.bool_)
-        infos = {
-            "nonfinite": nonfinite,
-            "_nonfinite": everywhere,
-            "nonfinite_count": self._nonfinite_count.copy(),
-            "_nonfinite_count": everywhere.copy(),
-        }
-        ended = terminated | truncated
-        if ended.any():
-            infos["final_obs"] = np.asarray(final_obs, np.float32)
-            infos["_final_obs"] = ended
-        return (
-            np.asarray(obs, np.float32),
-            np.asarray(reward, np.float32),
-            terminated,
-            truncated,
-            infos,
+        before = self.state
+        self._state, out = self._step_fn(before, actions)
+        next_step = self.autoreset_mode == AutoresetMode.NEXT_STEP
+        # Same-step returns the observations after the restarts, next-step those reached and, for
+        # the envs it resets now, those of the states they restart from.
+        returned = before.env.obs if next_step else self._state.env.obs
+        reached, returned, reward, terminated, truncated, nonfinite = (
+            np.array(x)
+            for x in jax.device_get(
+                (out.obs, returned, out.reward, out.terminated, out.truncated, out.nonfinite)
+            )
         )
+        reward = reward.astype(np.float64)
+        if next_step:
+            resetting = self._autoreset
+            if resetting.any():
+                # These envs start the episode drawn in the previous step, without stepping.
+                self._state = self._state.replace(
+                    env=_where_envs(jnp.asarray(resetting), before.env, self._state.env)
+                )
+                reached[resetting] = returned[resetting]
+                reward[resetting] = 0.0
+                terminated[resetting] = truncated[resetting] = nonfinite[resetting] = False
+            self._obs = reached.astype(np.float32)
+            self._autoreset = terminated | truncated
+            infos = {"nonfinite": nonfinite, "_nonfinite": np.ones(self.num_envs, np.bool_)}
+        else:
+            ended = terminated | truncated
+            self._obs = returned.astype(np.float32)
+            infos = {"nonfinite": nonfinite & ~ended, "_nonfinite": np.ones(self.num_envs, np.bool_)}
+            if ended.any():
+                final_obs = np.full(self.num_envs, None, dtype=object)
+                for i in np.flatnonzero(ended):
+                    final_obs[i] = reached[i].copy()
+                infos["final_obs"], infos["_final_obs"] = final_obs, ended.copy()
+                infos["final_info"] = {"nonfinite": nonfinite & ended, "_nonfinite": ended.copy()}
+                infos["_final_info"] = ended.copy()
+        return self._obs.copy(), reward, terminated, truncated, infos
 
 
 # -- registration ----------------------------------------------------------------------------------
