@@ -419,6 +419,9 @@ def validate(cfg: Config) -> None:
         if t.max_width and t.max_width < t.branching[0]:
             raise ConfigError(f"tree.max_width: {t.max_width} is below the {t.branching[0]} "
                               "root candidates")
+        if not cfg.ppo.gamma > 0:
+            raise ConfigError(f"ppo.gamma: must be > 0 with a tree (its logits scale by gamma^-depth), "
+                              f"got {cfg.ppo.gamma}")
         if not t.beta_init > 0:
             raise ConfigError(f"tree.beta_init: must be > 0, got {t.beta_init}")
         if not t.gaussian_sigma > 0:

@@ -362,6 +362,79 @@ def test_pruning_keeps_max_width_valid_nodes_with_their_root_candidates():
     assert len(seen) > width, "different keys prune differently"
 
 
+def _plackett_luce_inclusion(priority: np.ndarray, keep: int) -> np.ndarray:
+    """P(node i is among ``keep`` nodes drawn one by one without replacement, each draw with
+    probability proportional to ``exp(priority)`` among the nodes not yet drawn), by enumerating
+    every ordered draw (float64)."""
+    w = np.exp(priority - priority.max())
+    incl = np.zeros(len(w))
+    for seq in itertools.permutations(range(len(w)), keep):
+        p, left = 1.0, w.sum()
+        for i in seq:
+            p *= w[i] / left
+            left -= w[i]
+        incl[list(seq)] += p
+    return incl
+
+
+PRUNE_ROOT, PRUNE_LEVEL = (-0.6, 0.1, 0.7), (0.3, -0.5)
+
+
+def _prune_reward(x):
+    return 1.5 * np.cos(3.0 * x)
+
+
+def _prune_score(x):
+    return 2.0 * np.sin(2.0 * x) + x
+
+
+def _prune_step(state, action):
+    x = state.data + action[0]
+    return state.replace(data=x, obs=x[None], reward=jnp.asarray(1.5, jnp.float32) * jnp.cos(3.0 * x))
+
+
+def _prune_propose(obs, key, mean=False):
+    """Root candidate k takes PRUNE_ROOT[k]; copy j of a level-1 node takes PRUNE_LEVEL[j]."""
+    del key, mean
+    n = obs.shape[0]
+    grid = jnp.asarray(PRUNE_ROOT if n == 3 else PRUNE_LEVEL, jnp.float32)
+    a = jnp.tile(grid, n // grid.shape[0])[:, None]
+    return a, a, jnp.zeros((n,))
+
+
+def test_pruning_draws_survivors_from_the_softmax_of_return_plus_leaf_score():
+    """A (3, 2) tree pruned to 3 of its 6 leaves on a deterministic chain (``x' = x + a``, reward
+    ``1.5 cos 3x'``): over many keys, how often each leaf survives matches the exact inclusion
+    probabilities of drawing 3 without replacement from ``softmax(R + gamma^2 W(x))``, with R the
+    discounted rewards along the path and W the score, both computed here in NumPy from the
+    actions; the survivors keep their root candidates."""
+    shape = TreeShape((3, 2), behaviour="proposal", max_width=3)
+    lo, hi = np.array([-2.0], np.float32), np.array([2.0], np.float32)
+    score = lambda obs: 2.0 * jnp.sin(2.0 * obs[:, 0]) + obs[:, 0]  # noqa: E731, _prune_score
+    root = _chain_state(0.0)
+
+    def one(key):
+        return expand(shape, jax.vmap(_prune_step), root, key, _prune_propose, score, GAMMA, lo, hi)
+
+    n = 20000
+    trees = _np(jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(11), n)))
+    leaves = [(k, j) for k in range(3) for j in range(2)]
+    x1 = np.array([PRUNE_ROOT[k] for k, _ in leaves])
+    x2 = x1 + np.array([PRUNE_LEVEL[j] for _, j in leaves])
+    ret = _prune_reward(x1) + GAMMA * _prune_reward(x2)
+    want = _plackett_luce_inclusion(ret + GAMMA**2 * _prune_score(x2), 3)
+    assert np.ptp(want) > 0.5, "the priorities must make the inclusion probabilities far from uniform"
+    # which unpruned leaf each survivor is, by its position
+    idx = np.abs(trees.leaf_obs[..., 0][..., None] - x2.astype(np.float32)).argmin(-1)  # (n, 3)
+    np.testing.assert_allclose(trees.leaf_obs[..., 0], x2[idx], atol=1e-6)
+    assert (np.sort(idx, axis=1)[:, 1:] != np.sort(idx, axis=1)[:, :-1]).all(), "without replacement"
+    np.testing.assert_array_equal(trees.leaf_candidate, np.array([k for k, _ in leaves])[idx])
+    np.testing.assert_allclose(trees.partial_return, ret[idx], rtol=1e-5, atol=1e-5)
+    freq = np.bincount(idx.ravel(), minlength=6) / n
+    se = np.sqrt(want * (1 - want) / n)
+    np.testing.assert_allclose(freq, want, atol=float(4.5 * se.max()))
+
+
 # -- behaviour policies (on a 1-D chain whose leaf position is the sum of its actions) -------------
 
 
