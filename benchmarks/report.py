@@ -1,0 +1,634 @@
+"""Render the results tables of docs/benchmarks.md and README.md from the data in benchmarks/results/.
+
+    python benchmarks/report.py            # rewrite every table in the docs from the data
+    python benchmarks/report.py --check    # exit 1, naming each table, where the docs differ from the data
+
+A table sits in a doc between two marker comments; the script owns what is between them:
+
+    <!-- report:NAME -->
+    ...rendered Markdown...
+    <!-- /report -->
+
+``NAME`` is a key of `BLOCKS`. Each block starts with the numbered commands that produced its data,
+each with its card (device kind), JAX version and date; its tables refer to them by number. The data:
+
+* speed benchmarks (`env_throughput.py`, `tree_throughput.py`, `train_speed.py`, ...): the JSON they
+  write, a header (``device``, ``jax``, ``date``, ``command``) and ``rows``. A row with a
+  ``superseded`` note is kept in the file but not rendered. ``cpu/speed-cpu-*.json`` holds several such
+  runs under ``runs`` (figures transcribed from the docs of runs whose own JSON was not kept).
+* learning runs (`learning.py`, `stmax train`): one folder per run (``config.yaml``,
+  ``metrics.jsonl``, ``summary.json`` where the run completed; ``eval.csv`` and ``metrics.csv`` for a
+  run whose ``metrics.jsonl`` was lost), and a ``meta.json`` in the folder above with the card, host,
+  JAX version and each run's date and command (``{"runs": {"<run folder>": {"date", "command",
+  "note"}}}``).
+
+Returns are the deterministic evaluation (``mode: mean``): mean ± std over seeds of each seed's mean
+return. The script needs no JAX; it reads files only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import pathlib
+import re
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import yaml
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+DOCS = (ROOT / "docs" / "benchmarks.md", ROOT / "README.md")
+MIB = 2**20
+_BLOCK = re.compile(r"(<!-- report:([\w.-]+) -->\n)(.*?)(<!-- /report -->)", re.S)
+
+
+class ReportError(Exception):
+    """Missing or malformed data, or a doc whose markers do not match the blocks."""
+
+
+# --------------------------------------------------------------------------------------------- formats
+
+def sig3(x: float | None) -> str:
+    """``x`` to three significant figures with k/M suffixes: 1.50M, 438k, 37.9k, 939."""
+    if x is None:
+        return "-"
+    units = ((1e6, "M"), (1e3, "k"), (1.0, ""))
+    for i, (scale, suffix) in enumerate(units):
+        v = abs(x) / scale
+        if v >= 1 or scale == 1.0:
+            digits = max(0, 2 - math.floor(math.log10(v))) if v else 0
+            text = f"{v:.{digits}f}"
+            if float(text) >= 1000 and i > 0:  # 999.7k rounds to 1.00M
+                text, suffix = f"{v / 1000:.2f}", units[i - 1][1]
+            return ("-" if x < 0 else "") + text + suffix
+    raise AssertionError("unreachable")
+
+
+def steps(x: float) -> str:
+    """Env steps: 41k, 492k, 1.84M, 30.04M."""
+    return f"{x / 1e3:.0f}k" if x < 1e6 else f"{x / 1e6:.2f}M"
+
+
+def num(x: float | None, digits: int = 0) -> str:
+    return "-" if x is None else f"{x:,.{digits}f}"
+
+
+def mib(b: float | None) -> str:
+    return "-" if not b else f"{b / MIB:,.0f}"
+
+
+def when(date: str) -> str:
+    """ISO timestamps as ``2026-12-14 05:56 UTC``; other text as it is."""
+    m = re.fullmatch(r"(\d{4}-\d\d-\d\d)T(\d\d:\d\d):\d\d(?:\.\d+)?\+00:00", date)
+    return f"{m[1]} {m[2]} UTC" if m else date
+
+
+def markdown_table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head),
+            *("| " + " | ".join(r) + " |" for r in rows)]
+
+
+# ----------------------------------------------------------------------------------------------- data
+
+def read_json(path: pathlib.Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ReportError(f"{path} not found") from None
+    except json.JSONDecodeError as e:
+        raise ReportError(f"{path}: not JSON ({e})") from None
+
+
+@dataclasses.dataclass
+class Source:
+    """One command and what it ran on: the numbered entries at the top of a block."""
+
+    command: str
+    card: str
+    jax: str
+    date: str
+    host: str = ""
+    note: str = ""
+
+    def card_text(self, short: bool = False) -> str:
+        if self.card != "cpu":
+            return self.card
+        return "CPU, " + (self.host.split(" (")[0] if short else self.host)
+
+    def line(self) -> str:
+        text = f"`{self.command}`: {self.card_text()}, JAX {self.jax}, {when(self.date)}"
+        return f"{text}. {self.note}" if self.note else text
+
+
+def speed_run(results: pathlib.Path, rel: str, name: str | None = None) -> tuple[Source, list[dict]]:
+    """The header and rendered rows of a speed benchmark's JSON (``name``: one run of a ``runs`` file)."""
+    data = read_json(results / rel)
+    if name is not None:
+        if name not in data.get("runs", {}):
+            raise ReportError(f"{results / rel}: no run {name!r}")
+        data = data["runs"][name]
+    try:
+        src = Source(data["command"], data["device"], data["jax"], data["date"], data.get("host", ""),
+                     data.get("note", ""))
+    except KeyError as e:
+        raise ReportError(f"{results / rel}: header has no {e}") from None
+    return src, [r for r in data["rows"] if "superseded" not in r and "error" not in r]
+
+
+@dataclasses.dataclass
+class Eval:
+    env_steps: int
+    time: float
+    mean: float
+    std: float
+    per_seed: list[float] | None
+
+
+class Run:
+    """A learning run's folder: its config, evaluations (deterministic mode), training rows, summary."""
+
+    def __init__(self, results: pathlib.Path, rel: str):
+        self.rel, self.dir = rel, results / rel
+        if not (self.dir / "config.yaml").is_file():
+            raise ReportError(f"{self.dir}: no config.yaml")
+        self.cfg = yaml.safe_load((self.dir / "config.yaml").read_text())
+        tree, train = self.cfg.get("tree", {}), self.cfg.get("train", {})
+        self.task = self.cfg["task"]
+        self.depth = int(tree.get("depth", 0))
+        self.variant = tree.get("variant", "C") if self.depth else ""
+        self.seeds = int(train.get("num_seeds", 1))
+        self.iterations_per_call = int(train.get("iterations_per_call", 1))
+        b = list(tree.get("branching", [8])) if self.depth else []
+        self.branching = (b + b[-1:] * self.depth)[: self.depth]
+        self.max_width = int(tree.get("max_width", 0))
+        self.evals, self.trains = self._metrics()
+        path = self.dir / "summary.json"
+        self.summary = read_json(path) if path.is_file() else None
+        self.source = self._source(results)
+
+    def _metrics(self) -> tuple[list[Eval], list[dict]]:
+        jsonl = self.dir / "metrics.jsonl"
+        if jsonl.is_file():
+            rows = [json.loads(line) for line in jsonl.read_text().splitlines() if line.strip()]
+            evals = [r for r in rows if r["kind"] == "eval"]
+            trains = [r for r in rows if r["kind"] == "train"]
+        elif (self.dir / "eval.csv").is_file():  # a run whose metrics.jsonl did not come back
+            evals = list(csv.DictReader((self.dir / "eval.csv").open()))
+            path = self.dir / "metrics.csv"
+            trains = [{k: float(v) for k, v in r.items() if k != "kind"}
+                      for r in csv.DictReader(path.open())] if path.is_file() else []
+        else:
+            raise ReportError(f"{self.dir}: no metrics.jsonl (nor eval.csv)")
+        out = []
+        for r in evals:
+            if r["mode"] != "mean":
+                continue
+            seeds = r.get("per_seed_mean")
+            if seeds:
+                m = sum(seeds) / len(seeds)
+                s = math.sqrt(sum((x - m) ** 2 for x in seeds) / len(seeds))
+            else:  # eval.csv: the same mean and std over seeds, without the per-seed values
+                m, s = float(r["return_mean"]), float(r["seed_std"])
+            out.append(Eval(int(float(r["env_steps"])), float(r["time"]), m, s, seeds))
+        return out, trains
+
+    def _source(self, results: pathlib.Path) -> Source:
+        for parent in self.dir.parents:
+            path = parent / "meta.json"
+            if path.is_file():
+                meta = read_json(path)
+                key = self.dir.relative_to(parent).as_posix()
+                if key not in meta.get("runs", {}):
+                    raise ReportError(f"{path} says nothing of run {key}")
+                r = meta["runs"][key]
+                return Source(r["command"], meta["card"], meta["jax"], r["date"], meta.get("host", ""),
+                              r.get("note", ""))
+            if parent == results:
+                break
+        raise ReportError(f"{self.dir}: no meta.json above it")
+
+    @property
+    def name(self) -> str:
+        return self.dir.name
+
+    def task_steps_per_decision(self) -> int:
+        """Tree edges (level widths capped at ``max_width``, each node stepped once per child) + the
+        executed step."""
+        edges, width = 0, 1
+        for b in self.branching:
+            edges += width * b
+            width = min(width * b, self.max_width) if self.max_width else width * b
+        return edges + 1
+
+    def shape(self) -> str:
+        return "x".join(map(str, self.branching)) if self.depth else "-"
+
+    @property
+    def complete(self) -> bool:
+        return self.summary is not None
+
+    def decisions_per_s(self) -> float | None:
+        """The summary's rate (all seeds), else the harmonic mean of the logged rates after the first."""
+        if self.summary:
+            return self.summary.get("steps_per_s")
+        rates = [float(r["sps"]) for r in self.trains[1:]]
+        return len(rates) / sum(1 / r for r in rates) if rates else None
+
+    def first_call_s(self) -> float | None:
+        s = self.summary or {}
+        return s.get("first_iteration_s") or s.get("first_call_s")
+
+    def env_steps(self) -> int:
+        if self.summary:
+            return self.summary["env_steps_per_seed"]
+        return int(float(self.trains[-1]["env_steps"])) if self.trains else 0
+
+    def wall_s(self) -> float | None:
+        if self.summary:
+            return self.summary["wall_time_s"]
+        return float(self.trains[-1]["time"]) if self.trains else None
+
+    def final(self) -> Eval | None:
+        return self.evals[-1] if self.evals else None
+
+
+# --------------------------------------------------------------------------------------------- tables
+
+class Sources:
+    """The numbered commands at the top of a block, in the order the tables first cite them."""
+
+    def __init__(self) -> None:
+        self.items: list[tuple[Source, list[str]]] = []
+
+    def ref(self, src: Source, run: str = "") -> str:
+        """The number of ``src`` (listed now if it is new); ``run`` (a run folder) is listed under it."""
+        for i, (s, runs) in enumerate(self.items):
+            if s == src:
+                if run:
+                    runs.append(run)
+                return str(i + 1)
+        self.items.append((src, [run] if run else []))
+        return str(len(self.items))
+
+    def lines(self) -> list[str]:
+        out = []
+        for i, (s, runs) in enumerate(self.items):
+            folders: dict[str, list[str]] = {}
+            for r in runs:
+                folder, _, name = r.rpartition("/")
+                folders.setdefault(folder, []).append(name)
+            where = "; ".join(f"`{f}/`: {', '.join(n)}" for f, n in folders.items())
+            line = s.line() + ("" if s.line().endswith(".") else ".")
+            out.append(f"{i + 1}. {line}" + (f" Data: {where}." if runs else ""))
+        return out
+
+
+def cell(e: Eval | None, seeds: int, time: bool = True, at: bool = False) -> str:
+    """``mean ± std`` over seeds (the mean alone for one seed), with env steps and/or time after it."""
+    if e is None:
+        return "-"
+    text = f"{e.mean:.1f}" if seeds == 1 else f"{e.mean:.1f} ± {e.std:.1f}"
+    extra = ([steps(e.env_steps)] if at else []) + ([f"{e.time:.0f} s"] if time else [])
+    return f"{text} ({', '.join(extra)})" if extra else text
+
+
+def runs_table(runs: Sequence[Run], srcs: Sources, memory: bool = True) -> list[str]:
+    """One row per run: what it cost and where it ended."""
+    head = ["run", "cmd", "seeds", "tree", "task steps / decision", "decisions/s (all seeds)",
+            "first call (s)", "compile (s): iteration, eval", *(["peak MiB"] if memory else []),
+            "wall-clock (s)", "env steps per seed", "final return per seed"]
+    rows = []
+    for r in runs:
+        f = r.final()
+        comp = (r.summary or {}).get("compile_s") or {}
+        rows.append([r.name, srcs.ref(r.source, r.rel), str(r.seeds),
+                     f"{r.variant} {r.shape()}" if r.depth else "-", str(r.task_steps_per_decision()),
+                     sig3(r.decisions_per_s()), num(r.first_call_s()),
+                     f"{comp['iteration']:.0f}, {comp['evaluate']:.0f}" if comp else "-",
+                     *([mib((r.summary or {}).get("peak_device_bytes"))] if memory else []),
+                     num(r.wall_s()), steps(r.env_steps()) + ("" if r.complete else " (cut)"),
+                     ", ".join(f"{x:.0f}" for x in f.per_seed) if f and f.per_seed else "-"])
+    return markdown_table(head, rows)
+
+
+@dataclasses.dataclass
+class Group:
+    """Rows of a curve table: ``columns`` maps a column title to the runs whose evaluations fill it."""
+
+    label: str
+    columns: dict[str, list[str]]
+    max_steps: float = math.inf
+
+
+def curve_table(results: pathlib.Path, groups: Sequence[Group], titles: Sequence[str]) -> list[str]:
+    """Evaluations side by side: per group, one row per env-step count that any of its runs evaluated at."""
+    rows = []
+    for g in groups:
+        cols = {t: [Run(results, rel) for rel in g.columns.get(t, [])] for t in titles}
+        points = sorted({e.env_steps for runs in cols.values() for r in runs for e in r.evals
+                         if e.env_steps <= g.max_steps})
+        for i, p in enumerate(points):
+            hits = {t: [(e, r.seeds) for r in cols[t] for e in r.evals if e.env_steps == p] for t in titles}
+            rows.append([g.label if i == 0 else "", steps(p),
+                         *(cell(*hits[t][0]) if hits[t] else "" for t in titles)])
+    return markdown_table(["task", "env steps per seed", *titles], rows)
+
+
+def index_table(results: pathlib.Path, columns: dict[str, str]) -> list[str]:
+    """Runs side by side (``{title: run}``), one row per evaluation in its order."""
+    runs = {t: Run(results, rel) for t, rel in columns.items()}
+    rows = [[str(i + 1), *(cell(r.evals[i], r.seeds, at=True) if i < len(r.evals) else ""
+                           for r in runs.values())] for i in range(max(len(r.evals) for r in runs.values()))]
+    return markdown_table(["evaluation", *(f"{t}: return (env steps, time)" for t in columns)], rows)
+
+
+def block(srcs: Sources, *tables: list[str]) -> str:
+    out = srcs.lines()
+    for t in tables:
+        out += ["", *t]
+    return "\n".join(out) + "\n"
+
+
+# --------------------------------------------------------------------------------------------- blocks
+
+SPEED_CPU = "cpu/speed-cpu-2026-12-14.json"
+GPU_D0 = "gpu/learning-h100-2026-12-14/"  # depth 0 (5 seeds), cartpole-swingup depth 1, one seed (K=1)
+GPU_15 = "gpu/learning-h100-2026-12-15/"  # the README's GPU run, one seed with K=10
+GPU_WALKER = "gpu/learning-h100-2026-12-15-walker/"
+GPU_DEPTH = "gpu/learning-h100-2026-12-15-depth/"
+CPU_C = "cpu/learning-cpu-2026-12-15/"  # cartpole-swingup, pendulum-swingup
+CPU_CHEETAH = "cpu/learning-cpu-2026-12-15-cheetah/"
+CPU_WALKER = "cpu/learning-cpu-2026-12-15-walker/"
+
+
+def env_gpu(results: pathlib.Path) -> str:
+    srcs, rows = Sources(), []
+    for rel in ("gpu/env_throughput-h100-2026-12-14b.json", "gpu/env_throughput-h100-2026-12-14.json"):
+        src, data = speed_run(results, rel)
+        ref = srcs.ref(src)
+        rows += [[ref, r["task"], str(r["batch_size"]), str(r["n_substeps"]), num(r["task_sps"]),
+                  num(r["mjx_sps"]), f"{r['ratio']:.3f}", f"{r['task_compile_s']:.1f}",
+                  f"{r['mjx_compile_s']:.1f}"] for r in data]
+    return block(srcs, markdown_table(
+        ["cmd", "task", "batch", "substeps", "task steps/s", "mjx steps/s (x substeps)", "ratio task/mjx",
+         "compile task (s)", "compile mjx (s)"], rows))
+
+
+def model_edits_cpu(results: pathlib.Path) -> str:
+    srcs = Sources()
+    src, data = speed_run(results, SPEED_CPU, "model_edits")
+    ref = srcs.ref(src)
+    rows = [[ref, r["task"], f"`{r['edit']}`", str(r["batch_size"]), num(r["with_sps"]),
+             num(r["without_sps"]), f"{r['speedup']:.2f}"] for r in data]
+    return block(srcs, markdown_table(["cmd", "task", "edit", "batch", "steps/s with all edits",
+                                       "steps/s without this edit", "speed-up from the edit"], rows))
+
+
+def tree_gpu(results: pathlib.Path) -> str:
+    srcs, rows = Sources(), []
+    for rel in ("gpu/tree_throughput-h100-2026-12-15.json", "gpu/tree_throughput-h100-2026-12-15b.json"):
+        src, data = speed_run(results, rel)
+        ref = srcs.ref(src)
+        for r in data:
+            tree = "edges" in r  # the depth-0 row times training only
+            ratio = f"{r['ratio']:.3f}" if tree else "-"
+            rows.append([ref, str(r["depth"]), "x".join(map(str, r["branching"])) or "-",
+                         str(r["max_width"] or "-"), "x".join(map(str, r.get("widths", []))) or "-",
+                         str(r.get("edges", "-")), num(r.get("tree_eps")), num(r.get("mjx_eps")),
+                         f"**{ratio}**" if tree and r["ratio"] >= 0.8 else ratio,
+                         num(r.get("train_dps")), num(r["expand_bytes"] / MIB, 1) if tree else "-",
+                         num(r["iteration_bytes"] / MIB, 1) if "iteration_bytes" in r else "-",
+                         num(r["device_peak_bytes"] / MIB, 1)])
+    return block(srcs, markdown_table(
+        ["cmd", "d", "branching", "max width", "level widths", "edges / decision", "tree edges/s",
+         "bare mjx edges/s", "ratio", "train decisions/s", "expand MiB", "iteration MiB",
+         "device peak MiB (running max)"], rows))
+
+
+PHASES = ("physics", "collect", "update", "iteration", "loop", "overlap")
+
+
+def train_speed_gpu(results: pathlib.Path) -> str:
+    srcs = Sources()
+    src, (prof,) = speed_run(results, "gpu/train_speed-h100-2026-12-14.json")
+    src2, variants = speed_run(results, "gpu/train_speed-h100-2026-12-14-xla.json")
+    rows = []
+    for ref, label, r in [(srcs.ref(src), "default (profiled)", prof),
+                          *((srcs.ref(src2), f"`{v['xla_flags']}`" if v["xla_flags"] else "default", v)
+                            for v in variants)]:
+        rows.append([ref, label, *(num(r.get(f"{k}_ms"), 1) for k in PHASES), num(r["iteration_sps"]),
+                     num(r["overlap_sps"]), num(r.get("kernels_per_iteration")),
+                     num(r["device_peak_bytes"] / MIB)])
+    kernels = []
+    for k in prof["profile"]["top_kernels"][:13]:
+        name = re.sub(r"^void |\(anonymous namespace\)::", "", k["name"]).split("(")[0].split("<")[0]
+        name = name[:48] + "..." if len(name) > 48 else name
+        kernels.append([f"{k['s_per_iteration'] * 1e3:.2f}", num(k["calls_per_iteration"]), f"`{name}`"])
+    return block(srcs, markdown_table(
+        ["cmd", "variant", *(f"{k} ms" for k in PHASES[:4]), "loop ms/iter", "overlap ms/iter",
+         "iteration env steps/s", "overlap env steps/s", "kernels/iter", "device peak MiB"], rows),
+        markdown_table(["kernel ms / iteration (cmd 1)", "launches / iteration", "kernel"], kernels))
+
+
+def train_speed_cpu(results: pathlib.Path) -> str:
+    srcs = Sources()
+    src, data = speed_run(results, SPEED_CPU, "train_speed")
+    ref = srcs.ref(src)
+    phases = [[ref, str(r["seeds"]), str(r["envs"]), *(num(r[f"{k}_ms"], 1) for k in PHASES),
+               num(r["iteration_sps"])] for r in data]
+    scans = []
+    for name in ("train_speed_scan_loop5", "train_speed_scan_loop10"):
+        src, data = speed_run(results, SPEED_CPU, name)
+        ref = srcs.ref(src)
+        scans += [[ref, str(r["loop"]), *(num(r.get(f"{k}_ms"), 1)
+                                          for k in ("iteration", "chain", "loop", "overlap", "scan")),
+                   num(r["scan_sps"])] for r in data]
+    src, data = speed_run(results, SPEED_CPU, "train_iterations_per_call")
+    ref = srcs.ref(src)
+    calls = [[ref, str(r["iterations_per_call"]), num(r["steps_per_s"]), num(r["first_call_s"], 1)]
+             for r in data]
+    return block(srcs,
+                 markdown_table(["cmd", "seeds", "envs per seed", *(f"{k} ms" for k in PHASES[:4]),
+                                 "loop ms/iter", "overlap ms/iter", "iteration env steps/s"], phases),
+                 markdown_table(["cmd", "--loop", "iteration ms", "chain ms/iter", "loop ms/iter",
+                                 "overlap ms/iter", "scan ms/iter", "scan env steps/s"], scans),
+                 markdown_table(["cmd", "K (train.iterations_per_call)", "env steps/s", "first call (s)"],
+                                calls))
+
+
+def learning_gpu_depth0(results: pathlib.Path) -> str:
+    """Depth 0 on the GPU: four tasks at 5 seeds, and cartpole-swingup at one seed with K=1 and K=10."""
+    curves = {t: f"{GPU_D0}{t}-depth0" for t in ("cartpole-swingup", "pendulum-swingup", "walker-walk",
+                                                  "cheetah-run")}
+    runs = [*curves.values(), GPU_WALKER + "walker-walk-depth0"]  # the second walker run gives the memory
+    curves["1 seed, K=1"] = GPU_D0 + "one-seed/cartpole-swingup-depth0"
+    curves["1 seed, K=10"] = GPU_15 + "one-seed-k10/cartpole-swingup-depth0"
+    srcs = Sources()
+    table = runs_table([Run(results, rel) for rel in [*runs, *list(curves.values())[4:]]], srcs)
+    return block(srcs, table, index_table(results, curves))
+
+
+def _by_depth(results: pathlib.Path, groups: Sequence[Group], memory: bool = True) -> str:
+    titles = list(dict.fromkeys(t for g in groups for t in g.columns))
+    srcs = Sources()
+    runs = [Run(results, rel) for g in groups for t in titles for rel in g.columns.get(t, [])]
+    return block(srcs, runs_table(runs, srcs, memory), curve_table(results, groups, titles))
+
+
+def learning_gpu_depth(results: pathlib.Path) -> str:
+    cartpole = {"depth 0": [GPU_D0 + "cartpole-swingup-depth0-short", GPU_D0 + "cartpole-swingup-depth0"],
+                "depth 1 (8)": [GPU_D0 + "cartpole-swingup-depth1"],
+                "depth 2 (8x2)": [GPU_DEPTH + "cartpole-swingup-depth2"],
+                "depth 3 (8x2x2)": [GPU_DEPTH + "cartpole-swingup-depth3"]}
+    pendulum = {"depth 0": [GPU_D0 + "pendulum-swingup-depth0"],
+                "depth 1 (8)": [GPU_DEPTH + "pendulum-swingup-depth1"]}
+    return _by_depth(results, [Group("cartpole-swingup", cartpole, max_steps=4.1e6),
+                               Group("pendulum-swingup", pendulum, max_steps=2.1e6)])
+
+
+def _cpu_columns(base: str, task: str, depths: int, e_depth: int | None) -> dict[str, list[str]]:
+    cols = {f"depth {d}": [f"{base}{task}-depth{d}"] for d in range(depths)}
+    if e_depth is not None:
+        cols["E-variant"] = [f"{base}{task}-depth{e_depth}-E"]
+    return cols
+
+
+def learning_cpu_depth(results: pathlib.Path) -> str:
+    return _by_depth(results, [
+        Group("cartpole-swingup (E: depth 3)", _cpu_columns(CPU_C, "cartpole-swingup", 4, 3)),
+        Group("pendulum-swingup (E: depth 2)", _cpu_columns(CPU_C, "pendulum-swingup", 4, 2)),
+        Group("cheetah-run (E: depth 3)", _cpu_columns(CPU_CHEETAH, "cheetah-run", 4, 3)),
+        Group("walker-walk", _cpu_columns(CPU_WALKER, "walker-walk", 2, None))], memory=False)
+
+
+def readme_runs(results: pathlib.Path) -> str:
+    srcs = Sources()
+    gpu = Run(results, GPU_15 + "readme-gpu")
+    best = max(gpu.evals, key=lambda e: e.mean)
+    rows = [[srcs.ref(gpu.source, gpu.rel), "gpu", steps(gpu.env_steps()), num(gpu.first_call_s()),
+             num(gpu.wall_s()), sig3(gpu.decisions_per_s()), f"{gpu.evals[-1].mean:.1f}",
+             f"{best.mean:.1f} ({steps(best.env_steps)})"]]
+    src, data = speed_run(results, SPEED_CPU, "readme_cpu")
+    ref = srcs.ref(src)
+    rows += [[ref, r["preset"], steps(r["env_steps_per_seed"]), "-", num(r["wall_time_s"]), "-",
+              f"{r['final_return']:.0f}", "-"] for r in data]
+    return block(srcs, markdown_table(["cmd", "preset", "env steps", "first call (s)",
+                                       "training wall-clock (s)", "env steps/s", "final return",
+                                       "best return (at)"], rows))
+
+
+def headline(results: pathlib.Path) -> str:
+    """Return at equal decisions by depth: each row at the last evaluation that every tree run reached
+    (depth 0 at its last evaluation before that)."""
+    rows_spec = [
+        ("cartpole-swingup", [[GPU_D0 + "cartpole-swingup-depth0-short", GPU_D0 + "cartpole-swingup-depth0"],
+                              [GPU_D0 + "cartpole-swingup-depth1"], [GPU_DEPTH + "cartpole-swingup-depth2"],
+                              [GPU_DEPTH + "cartpole-swingup-depth3"]]),
+        ("pendulum-swingup", [[GPU_D0 + "pendulum-swingup-depth0"], [GPU_DEPTH + "pendulum-swingup-depth1"]]),
+        *((t, [[f"{base}{t}-depth{d}"] for d in range(n)])
+          for base, t, n in ((CPU_C, "cartpole-swingup", 4), (CPU_C, "pendulum-swingup", 4),
+                             (CPU_CHEETAH, "cheetah-run", 4), (CPU_WALKER, "walker-walk", 2))),
+    ]
+    rows = []
+    for task, cols in rows_spec:
+        runs = [[Run(results, rel) for rel in col] for col in cols]
+        budget = min(max(e.env_steps for r in col for e in r.evals) for col in runs[1:])
+        cells = []
+        for col in runs:
+            hits = sorted((e for r in col for e in r.evals if e.env_steps <= budget),
+                          key=lambda e: e.env_steps)
+            cells.append(cell(hits[-1], col[0].seeds, time=False, at=hits[-1].env_steps != budget)
+                         if hits else "-")
+        every = [r for col in runs for r in col]
+        rows.append([task, ", ".join(sorted({r.source.card_text(short=True) for r in every})),
+                     ", ".join(sorted({r.source.date[:10] for r in every})), steps(budget),
+                     *cells, *([""] * (4 - len(cells)))])
+    return "\n".join(markdown_table(["task", "card", "date", "decisions per seed", "depth 0 (PPO)", "depth 1",
+                                     "depth 2", "depth 3"], rows)) + "\n"
+
+
+BLOCKS: dict[str, Callable[[pathlib.Path], str]] = {
+    "env-gpu": env_gpu,
+    "model-edits-cpu": model_edits_cpu,
+    "tree-gpu": tree_gpu,
+    "train-speed-gpu": train_speed_gpu,
+    "train-speed-cpu": train_speed_cpu,
+    "learning-gpu-depth0": learning_gpu_depth0,
+    "learning-gpu-depth": learning_gpu_depth,
+    "learning-cpu-depth": learning_cpu_depth,
+    "readme-commands": readme_runs,
+    "headline": headline,
+}
+
+
+# ------------------------------------------------------------------------------------------------ docs
+
+def render_doc(text: str, results: pathlib.Path,
+               blocks: dict[str, Callable[[pathlib.Path], str]] = BLOCKS) -> tuple[str, list[str]]:
+    """``text`` with every block re-rendered, and the names of the blocks whose content changed."""
+    changed: list[str] = []
+
+    def sub(m: re.Match) -> str:
+        name = m[2]
+        if name not in blocks:
+            raise ReportError(f"unknown block {name!r} (known: {', '.join(blocks)})")
+        try:
+            new = blocks[name](results)
+        except ReportError as e:
+            raise ReportError(f"block {name}: {e}") from None
+        if new != m[3]:
+            changed.append(name)
+        return m[1] + new + m[4]
+
+    return _BLOCK.sub(sub, text), changed
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--check", action="store_true",
+                   help="change nothing; exit 1 if a table differs from what the data renders")
+    p.add_argument("--results", type=pathlib.Path, default=RESULTS,
+                   help="results folder (default: %(default)s)")
+    p.add_argument("--docs", type=pathlib.Path, nargs="+", default=list(DOCS),
+                   help="docs holding the tables (default: docs/benchmarks.md README.md)")
+    args = p.parse_args(argv)
+    stale, seen = [], set()
+    try:
+        for doc in args.docs:
+            if not doc.is_file():
+                raise ReportError(f"{doc} not found")
+            text = doc.read_text()
+            found = _BLOCK.findall(text)
+            if text.count("<!-- report:") != len(found):
+                raise ReportError(f"{doc}: a <!-- report:NAME --> marker without its <!-- /report -->")
+            seen |= {f[1] for f in found}
+            new, changed = render_doc(text, args.results)
+            stale += [f"{doc}: {name}" for name in changed]
+            if changed and not args.check:
+                tmp = doc.with_suffix(doc.suffix + ".tmp")
+                tmp.write_text(new)
+                tmp.replace(doc)
+    except ReportError as e:
+        print(f"report: {e}", file=sys.stderr)
+        return 2
+    missing = [name for name in BLOCKS if name not in seen]
+    for name in missing:
+        print(f"report: block {name} is in no doc", file=sys.stderr)
+    if args.check:
+        for s in stale:
+            print(f"report: {s} differs from the data (python benchmarks/report.py rewrites it)",
+                  file=sys.stderr)
+        return 1 if stale or missing else 0
+    for s in stale:
+        print(f"report: rewrote {s}")
+    return 1 if missing else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,146 @@
+"""`benchmarks/report.py`: the docs' tables are what the committed data renders, a table shows the
+numbers of its data (checked against values worked out by hand), and a changed number is caught."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import shutil
+import sys
+
+import pytest
+import yaml
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import report  # noqa: E402
+
+DOCS = [ROOT / "docs" / "benchmarks.md", ROOT / "README.md"]
+
+
+def test_committed_docs_match_the_committed_data(capsys):
+    assert report.main(["--check"]) == 0, capsys.readouterr().err
+
+
+def _run(session: pathlib.Path, name: str, tree: dict, evals: list[tuple[int, float, list[float]]],
+         train_rows: list[tuple[int, float, float]], summary: dict | None = None) -> None:
+    d = session / name
+    d.mkdir(parents=True)
+    (d / "config.yaml").write_text(yaml.safe_dump({"task": "cartpole-swingup", "tree": tree,
+                                                   "train": {"num_seeds": 2}}))
+    lines = [{"kind": "train", "iteration": i + 1, "env_steps": s, "time": t, "sps": sps}
+             for i, (s, t, sps) in enumerate(train_rows)]
+    for steps, time, seeds in evals:
+        for mode in ("mean", "sample"):  # the sample rows must not show up
+            lines.append({"kind": "eval", "env_steps": steps, "time": time, "mode": mode,
+                          "per_seed_mean": seeds if mode == "mean" else [-1.0, -1.0]})
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+    if summary is not None:
+        (d / "summary.json").write_text(json.dumps(summary))
+
+
+def test_learning_tables_render_a_synthetic_folder(tmp_path):
+    session = tmp_path / "cpu" / "s"
+    # depth 0, cut (no summary): speed = harmonic mean of the rates after the first = 2 / (1/200 + 1/400)
+    _run(session, "a", {"depth": 0}, evals=[(1000, 10.4, [100.0, 200.0]), (2000, 20.6, [300.0, 500.0])],
+         train_rows=[(1024, 5.0, 100.0), (2048, 15.0, 200.0), (3072, 25.0, 400.0)])
+    # depth 3, widths 4, 3, 2, levels pruned to 6 nodes: 1*4 + 4*3 + 6*2 = 28 edges, + the executed step
+    _run(session, "b", {"depth": 3, "branching": [4, 3, 2], "max_width": 6, "variant": "C"},
+         evals=[(1000, 11.0, [10.0, 30.0])], train_rows=[(1000, 9.0, 50.0)],
+         summary={"env_steps_per_seed": 2000, "steps_per_s": 1234.5, "first_call_s": 3.3,
+                  "wall_time_s": 12.6, "peak_device_bytes": 5 * 2**20,
+                  "compile_s": {"iteration": 2.4, "evaluate": 1.6}})
+    (session / "meta.json").write_text(json.dumps({
+        "card": "cpu", "host": "test host", "jax": "0.0",
+        "runs": {"a": {"date": "2026-01-01", "command": "python a"},
+                 "b": {"date": "2026-01-02T03:04:05+00:00", "command": "python b", "note": "Noted."}}}))
+    text = report._by_depth(tmp_path, [report.Group("cartpole-swingup", {"depth 0": ["cpu/s/a"],
+                                                                         "depth 3": ["cpu/s/b"]})])
+    lines = text.splitlines()
+    assert lines[:2] == [
+        "1. `python a`: CPU, test host, JAX 0.0, 2026-01-01. Data: `cpu/s/`: a.",
+        "2. `python b`: CPU, test host, JAX 0.0, 2026-01-02 03:04 UTC. Noted. Data: `cpu/s/`: b."]
+    assert "| a | 1 | 2 | - | 1 | 267 | - | - | - | 25 | 3k (cut) | 300, 500 |" in lines
+    assert "| b | 2 | 2 | C 4x3x2 | 29 | 1.23k | 3 | 2, 2 | 5 | 13 | 2k | 10, 30 |" in lines
+    # mean ± population std over the seeds' means: (100, 200) -> 150 ± 50, (300, 500) -> 400 ± 100
+    assert "| cartpole-swingup | 1k | 150.0 ± 50.0 (10 s) | 20.0 ± 10.0 (11 s) |" in lines
+    assert "|  | 2k | 400.0 ± 100.0 (21 s) |  |" in lines
+    assert "-1.0" not in text
+
+
+def test_speed_table_renders_a_synthetic_run_and_skips_superseded_rows(tmp_path):
+    head = {"device": "NVIDIA X", "jax": "9.9", "date": "2026-02-03T04:05:06+00:00", "command": "python e"}
+    row = {"task": "t", "batch_size": 64, "n_substeps": 2, "task_sps": 1234567.5, "mjx_sps": 1000000.0,
+           "ratio": 0.81, "task_compile_s": 1.24, "mjx_compile_s": 3.46}
+    gpu = tmp_path / "gpu"
+    gpu.mkdir()
+    (gpu / "env_throughput-h100-2026-12-14b.json").write_text(json.dumps({**head, "rows": [row]}))
+    old = {**row, "task": "old", "superseded": "the model changed"}
+    (gpu / "env_throughput-h100-2026-12-14.json").write_text(
+        json.dumps({**head, "command": "python f", "rows": [old]}))
+    lines = report.env_gpu(tmp_path).splitlines()
+    assert lines[0] == "1. `python e`: NVIDIA X, JAX 9.9, 2026-02-03 04:05 UTC."
+    assert "| 1 | t | 64 | 2 | 1,234,568 | 1,000,000 | 0.810 | 1.2 | 3.5 |" in lines
+    assert not any("old" in line for line in lines)
+
+
+def _copy(tmp_path: pathlib.Path) -> tuple[pathlib.Path, list[pathlib.Path]]:
+    results = tmp_path / "results"
+    shutil.copytree(report.RESULTS, results)
+    docs = [tmp_path / d.name for d in DOCS]
+    for src, dst in zip(DOCS, docs, strict=True):
+        shutil.copy(src, dst)
+    return results, docs
+
+
+def test_a_changed_number_in_the_data_fails_the_check(tmp_path, capsys):
+    results, docs = _copy(tmp_path)
+    args = ["--check", "--results", str(results), "--docs", *map(str, docs)]
+    assert report.main(args) == 0
+    path = results / "cpu/learning-cpu-2026-12-15-cheetah/cheetah-run-depth3/metrics.jsonl"
+    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    last = max(i for i, r in enumerate(rows) if r["kind"] == "eval" and r["mode"] == "mean")
+    rows[last]["per_seed_mean"][0] += 5.0
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    capsys.readouterr()
+    assert report.main(args) == 1
+    err = capsys.readouterr().err
+    assert "benchmarks.md: learning-cpu-depth differs" in err
+    assert "README.md: headline differs" in err
+    assert "env-gpu" not in err
+
+
+def test_a_changed_table_fails_the_check_and_is_rewritten(tmp_path, capsys):
+    results, docs = _copy(tmp_path)
+    args = ["--results", str(results), "--docs", *map(str, docs)]
+    text = docs[0].read_text()
+    assert "| 2 | pendulum-swingup | 65536 | 1 | 145,913,690 |" in text
+    docs[0].write_text(text.replace("| 2 | pendulum-swingup | 65536 | 1 | 145,913,690 |",
+                                    "| 2 | pendulum-swingup | 65536 | 1 | 145,913,691 |"))
+    assert report.main(["--check", *args]) == 1
+    assert "benchmarks.md: env-gpu differs" in capsys.readouterr().err
+    assert report.main(args) == 0  # rewrites the block from the data
+    assert docs[0].read_text() == text
+    assert report.main(["--check", *args]) == 0
+
+
+@pytest.mark.parametrize("edit,message", [
+    (lambda t: t.replace("<!-- report:env-gpu -->", "<!-- report:no-such-table -->"), "unknown block"),
+    (lambda t: t.replace("<!-- /report -->", "", 1), "without its <!-- /report -->"),
+])
+def test_bad_markers_are_refused_and_the_doc_kept(tmp_path, capsys, edit, message):
+    results, docs = _copy(tmp_path)
+    docs[0].write_text(edit(docs[0].read_text()))
+    before = docs[0].read_text()
+    assert report.main(["--results", str(results), "--docs", *map(str, docs)]) == 2
+    assert message in capsys.readouterr().err
+    assert docs[0].read_text() == before
+
+
+def test_missing_data_names_the_block_and_the_file(tmp_path, capsys):
+    results, docs = _copy(tmp_path)
+    (results / "gpu/tree_throughput-h100-2026-12-15b.json").unlink()
+    assert report.main(["--check", "--results", str(results), "--docs", *map(str, docs)]) == 2
+    err = capsys.readouterr().err
+    assert "block tree-gpu:" in err and "tree_throughput-h100-2026-12-15b.json not found" in err
