@@ -8,14 +8,14 @@ For each task and number of vmapped seeds S (``--seeds``) it times, side by side
 * **collect**: ``vmap(ppo.collect)``: the rollout with the policy and value networks;
 * **update**: ``vmap(ppo.update)`` on a collected batch: GAE and the epochs x minibatches of SGD;
 * **iteration**: ``vmap(ppo.iteration)``, what ``stmax train`` runs (collect + update in one jit);
-* **loop**: ``--loop`` iterations with the metrics fetched to the host after each one (the host
-  waits for the device, then the device for the host), per iteration; the host's share is
-  ``loop - iteration``;
+* **loop**: ``--loop`` iterations with the metrics fetched to the host after each one, as
+  ``stmax train`` does (the host waits for the device, then the device for the host), per
+  iteration; the host's share is ``loop - iteration``;
 * **chain**: ``--loop`` iterations, each fed the state of the one before, nothing fetched until
   the end (``chain - iteration``: what evolving states cost; ``loop - chain``: what fetching does);
-* **overlap**: the same as loop, one iteration behind (how `stmax_mjx.train.train` ran them from
-  2026-12-14 16:10 to 2026-12-15 01:45 UTC): iteration ``i + 1`` is dispatched before the metrics
-  of ``i`` are fetched;
+* **overlap**: the same as loop with the host one iteration behind: iteration ``i + 1`` is
+  dispatched before the metrics of ``i`` are fetched (what the host loop gains where dispatch
+  returns before the device is done);
 * **scan**: ``--loop`` iterations inside one jitted ``lax.scan`` (one dispatch for all, metrics
   fetched once), per iteration: what one call per iteration costs.
 
@@ -100,9 +100,8 @@ COLUMNS = (
 
 
 def _loop(it, ts, n: int, overlap: bool = False, fetch: bool = True) -> tuple[Any, float]:
-    """``n`` iterations, the metrics fetched after each (``overlap``: one iteration behind, as
-    `stmax_mjx.train.train` does; not ``fetch``: only the last state is waited for): seconds
-    per iteration."""
+    """``n`` iterations, the metrics fetched after each (``overlap``: one iteration behind; not
+    ``fetch``: only the last state is waited for): seconds per iteration."""
     t0 = time.perf_counter()
     pending = None
     for _ in range(n):
