@@ -582,6 +582,10 @@ def render_doc(text: str, results: pathlib.Path,
             new = blocks[name](results)
         except ReportError as e:
             raise ReportError(f"block {name}: {e}") from None
+        except KeyError as e:
+            raise ReportError(f"block {name}: the data has no field {e}") from None
+        except (ValueError, TypeError, OSError, yaml.YAMLError) as e:
+            raise ReportError(f"block {name}: unreadable data ({type(e).__name__}: {e})") from None
         if new != m[3]:
             changed.append(name)
         return m[1] + new + m[4]

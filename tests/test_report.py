@@ -144,3 +144,16 @@ def test_missing_data_names_the_block_and_the_file(tmp_path, capsys):
     assert report.main(["--check", "--results", str(results), "--docs", *map(str, docs)]) == 2
     err = capsys.readouterr().err
     assert "block tree-gpu:" in err and "tree_throughput-h100-2026-12-15b.json not found" in err
+
+
+def test_malformed_data_is_one_line_naming_the_block(tmp_path, capsys):
+    results, docs = _copy(tmp_path)
+    path = results / "gpu/tree_throughput-h100-2026-12-15.json"
+    data = json.loads(path.read_text())
+    del data["rows"][1]["ratio"]
+    path.write_text(json.dumps(data))
+    before = docs[0].read_text()
+    assert report.main(["--results", str(results), "--docs", *map(str, docs)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "report: block tree-gpu: the data has no field 'ratio'"
+    assert docs[0].read_text() == before
