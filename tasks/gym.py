@@ -13,10 +13,16 @@ task's C model, after `Task.prepare_render_model` has written the task state (e.
 position) into it. Headless machines need ``MUJOCO_GL=egl`` (or ``osmesa``) set before the first
 render.
 
-`TaskVectorEnv` steps `tasks.batched.BatchedEnv` and uses gymnasium's *same-step* autoreset
-(``metadata["autoreset_mode"] == AutoresetMode.SAME_STEP``): where an episode ends, the returned
-observation is already the next episode's first one (drawn from the reset pool), the reached one is
-in ``info["final_obs"]`` and ``info["_final_obs"]`` marks those envs.
+`TaskVectorEnv` steps `tasks.batched.BatchedEnv` and returns what gymnasium's own
+`gymnasium.vector.SyncVectorEnv` over ``num_envs`` `TaskEnv` returns for the same autoreset mode
+(``autoreset_mode=``: *same-step*, the default, or *next-step*; ``metadata["autoreset_mode"]``), so
+gymnasium's vector wrappers (e.g. ``gymnasium.wrappers.vector.RecordEpisodeStatistics``) work on it.
+The one difference: an ended episode restarts from the reset pool (`BatchedEnv`) rather than from a
+fresh draw of the initial-state distribution.
+
+Non-finite physics: `Task.step` flags it; the env's step then returns ``terminated=True``, reward 0,
+a zero observation and ``info["nonfinite"] = True``, and the vector env restarts that env as after
+any other episode end (see `TaskVectorEnv` for where the flag appears in each autoreset mode).
 """
 
 from __future__ import annotations
@@ -105,7 +111,9 @@ class TaskEnv(_HoldsState, gymnasium.Env):
 
     ``step`` returns the task's reward, ``terminated``/``truncated`` from its `State` (the task
     truncates at its own time limit), and ``info["nonfinite"]`` (the physics became non-finite on
-    this step; the episode is then terminated with zero reward and observation).
+    this step; the episode is then terminated, not truncated, with reward 0 and a zero
+    observation). The physics state stays non-finite: further steps without ``reset()`` return the
+    same; ``reset()`` starts a new episode.
     """
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 50}
@@ -252,8 +260,10 @@ class TaskVectorEnv(_HoldsState, VectorEnv):
     the step that ended it; the env then restarts as after any other episode end.
 
     ``reset(options={"reset_mask": m})`` resets only the envs where the (E,) bool array ``m`` is
-    set (fresh draws of the initial-state distribution) and returns the others' last observations;
-    ``reset`` takes one int ``seed`` (or None) for the whole batch.
+    set (fresh draws of the initial-state distribution; a pending next-step restart of those envs is
+    dropped) and returns the others' last observations; ``reset`` takes one int ``seed`` (or None)
+    for the whole batch. Setting `state` makes it the current state of every env (no restart
+    pending).
     """
 
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}

@@ -151,6 +151,12 @@ def test_vector_spaces_and_make_vec(venv):
     )
     assert isinstance(made.unwrapped, tgym.TaskVectorEnv)
     assert made.unwrapped._step_fn is venv._step_fn  # compiled once per task and batch shape
+    made = gymnasium.make_vec(
+        tgym.env_id(NAME), num_envs=NUM_ENVS, vectorization_mode="vector_entry_point",
+        autoreset_mode=AutoresetMode.NEXT_STEP,
+    )
+    assert made.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    assert venv.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP  # per instance
 
 
 def test_vector_step(venv):
