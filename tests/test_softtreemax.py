@@ -366,4 +366,127 @@ def test_tree_config_reaches_the_tree_shape():
     cfg = _cfg(depth=3, branching=[6, 2], max_width=10, behaviour="gaussian", gaussian_sigma=0.2)
     ppo = PPO(cfg)
     assert ppo.shape == TreeShape((6, 2, 2), "gaussian", 10, 0.2, False)
+    assert PPO(_cfg(depth=1, branching=[4], mean_candidate=True)).shape.mean_candidate
     assert dataclasses.replace(cfg.tree, depth=0).shape_branching() == ()
+
+
+# -- 4. every tree option reaches the loss ------------------------------------------------------------
+# Each PPO below differs from `_collected`'s in one option; its loss runs on that stored rollout.
+# References are computed here in NumPy from the stored tree (`_np_logits` above), with the leaf
+# score from the networks' own ``apply``.
+
+
+def _ppo_with(leaf: str, **tree) -> PPO:
+    base = {"depth": 2, "branching": [3, 2], "leaf": leaf, "beta_init": 1.5, "leaf_hidden": [8]}
+    return PPO(_cfg(**{**base, **tree}))
+
+
+def _np_tree_logits(ppo: PPO, params, tree, variant: str) -> np.ndarray:
+    """(B, K) float64 logits of the stored trees, by `_np_logits`, with W from the leaf network."""
+    net, p = (ppo.leaf_net, params["leaf"]) if ppo.leaf_net is not None else (ppo.critic, params["critic"])
+    w = np.asarray(net.apply(p, tree.leaf_obs), np.float64)
+    gamma, depth = ppo.cfg.ppo.gamma, ppo.cfg.tree.depth
+    G = np.asarray(tree.partial_return, np.float64) + np.where(np.asarray(tree.alive), gamma**depth * w, 0)
+    beta = float(np.exp(np.asarray(params["log_beta"], np.float64)))
+    return _np_logits(G, np.asarray(tree.leaf_candidate), np.asarray(tree.valid),
+                      tree.candidates.shape[1], beta, gamma, depth, variant)
+
+
+def _np_log_softmax(x: np.ndarray) -> np.ndarray:
+    x = x - x.max(-1, keepdims=True)
+    return x - np.log(np.exp(x).sum(-1, keepdims=True))
+
+
+def _np_entropy(x: np.ndarray) -> float:
+    logp = _np_log_softmax(x)
+    return float(np.mean(-(np.exp(logp) * logp).sum(-1)))
+
+
+@functools.cache
+def _loss_fn(ppo: PPO):
+    return jax.jit(jax.value_and_grad(ppo.loss, has_aux=True))
+
+
+@pytest.mark.parametrize("leaf", ["learned", "value"])
+def test_acting_log_prob_and_loss_entropy_follow_the_variant_and_leaf(leaf):
+    """The stored log pi(k*|s) is the C-logits' (the rollout's variant) with W from the leaf the
+    option names (learned head or critic); the loss's candidate entropy at the acting parameters is
+    the C- or E-logits' entropy as configured."""
+    _, ts, mb = _collected(leaf)
+    tree, choice = mb["tree"], np.asarray(mb["choice"])
+    ref = {v: _np_tree_logits(_ppo_with(leaf), ts.params, tree, v) for v in softtreemax.VARIANTS}
+    assert abs(_np_entropy(ref["C"]) - _np_entropy(ref["E"])) > 1e-3, "the variants must differ here"
+    acting = _np_log_softmax(ref["C"])[np.arange(len(choice)), choice]
+    np.testing.assert_allclose(mb["log_prob"], acting, rtol=1e-5, atol=1e-5)
+    for variant in softtreemax.VARIANTS:
+        (_, metrics), _ = _loss_fn(_ppo_with(leaf, variant=variant))(ts.params, mb)
+        np.testing.assert_allclose(float(metrics["candidate_entropy"]), _np_entropy(ref[variant]),
+                                   rtol=1e-5, err_msg=variant)
+
+
+def test_candidate_entropy_coefficient_lowers_the_loss_by_its_entropy():
+    _, ts, mb = _collected("value")
+    (base, m0), g0 = _loss_fn(_ppo_with("value"))(ts.params, mb)
+    (with_bonus, m1), g1 = _loss_fn(_ppo_with("value", candidate_ent_coef=0.3))(ts.params, mb)
+    np.testing.assert_allclose(float(with_bonus - base), -0.3 * float(m0["candidate_entropy"]),
+                               rtol=1e-4)
+    # the bonus's gradient raises the candidate entropy: a small step along -(g1 - g0) does
+    step = jax.tree.map(lambda a, b: -1e-3 * (a - b), g1, g0)
+    moved = jax.tree.map(lambda p, s: p + s, ts.params, step)
+    (_, m2), _ = _loss_fn(_ppo_with("value"))(moved, mb)
+    assert float(m2["candidate_entropy"]) > float(m0["candidate_entropy"])
+
+
+def test_learn_beta_and_value_pg_decide_which_parameters_the_policy_gradient_reaches():
+    """With no value loss and no entropy bonus the loss is the policy loss alone: log beta gets a
+    gradient only with ``learn_beta``; the critic gets one only with ``leaf: value_pg`` (as the
+    leaf score), none with ``leaf: value``."""
+    _, ts, mb = _collected("value")
+    grads = {}
+    for name, leaf, extra in (("value", "value", {}), ("value_pg", "value_pg", {}),
+                              ("fixed_beta", "value", {"learn_beta": False})):
+        ppo = PPO(config.from_dict({**TINY, "ppo": {**TINY["ppo"], "vf_coef": 0.0, "ent_coef": 0.0},
+                                    "tree": {"depth": 2, "branching": [3, 2], "leaf": leaf,
+                                             "beta_init": 1.5, **extra}}))
+        grads[name] = jax.jit(jax.grad(lambda p, b, ppo=ppo: ppo.loss(p, b)[0]))(ts.params, mb)
+
+    def size(g):
+        return max(float(jnp.abs(x).max()) for x in jax.tree.leaves(g))
+
+    assert size(grads["value"]["critic"]) == 0.0
+    assert size(grads["value_pg"]["critic"]) > 1e-6
+    assert abs(float(grads["value"]["log_beta"])) > 1e-6
+    assert float(grads["fixed_beta"]["log_beta"]) == 0.0
+    for a, b in zip(jax.tree.leaves(grads["value"]["actor"]),  # the rest is unchanged
+                    jax.tree.leaves(grads["fixed_beta"]["actor"]), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_mean_candidate_has_no_density_correction_in_the_loss():
+    """At moved actor parameters the loss's candidate distribution is softmax(l + log pi_new(a_k) -
+    log pi_old(a_k)) over the stored candidates, except candidate 1 with ``mean_candidate`` (not a
+    sample: no correction)."""
+    _, ts, mb = _collected("value")
+    tree = mb["tree"]
+    leaves, treedef = jax.tree.flatten(ts.params["actor"])
+    keys = jax.random.split(jax.random.key(5), len(leaves))
+    actor = jax.tree.unflatten(treedef, [x + 0.3 * jax.random.normal(k, x.shape)
+                                         for k, x in zip(keys, leaves, strict=True)])
+    moved = {**ts.params, "actor": actor}
+    ppo = _ppo_with("value")
+    lo, hi = ppo.task.action_low, ppo.task.action_high
+    # the proposal's density at the stored pre-squash candidates, computed here from its definition
+    mean, std = (np.asarray(x, np.float64)[:, None] for x in ppo.actor.apply(actor, mb["obs"]))
+    u = np.asarray(tree.u, np.float64)
+    half = 0.5 * (hi - lo)
+    log_new = np.sum(-0.5 * ((u - mean) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi)
+                     - np.log(half * (1 - np.tanh(u) ** 2)), axis=-1)
+    delta = log_new - np.asarray(tree.log_prob, np.float64)
+    logits = _np_tree_logits(ppo, moved, tree, "C")
+    no_first = delta.copy()
+    no_first[:, 0] = 0.0
+    assert abs(_np_entropy(logits + delta) - _np_entropy(logits + no_first)) > 1e-2
+    for flag, d in ((False, delta), (True, no_first)):
+        (_, metrics), _ = _loss_fn(_ppo_with("value", mean_candidate=flag))(moved, mb)
+        np.testing.assert_allclose(float(metrics["candidate_entropy"]), _np_entropy(logits + d),
+                                   rtol=1e-4, err_msg=f"mean_candidate={flag}")
