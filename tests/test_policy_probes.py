@@ -157,3 +157,47 @@ def test_tree_policy_learns_the_bandit_and_beats_its_proposal(depth):
         tree, proposal = curve[it]
         assert 1 - tree["sample"] < 0.5 * (1 - proposal), it
     assert final["sample"] > curve[EVAL_AT[-1]][1] - 2e-3
+
+
+# -- 3. pruning inside PPO ---------------------------------------------------------------------------
+
+
+class Chain(Bandit):
+    """``x' = x + a``, observation ``(x, x^2)``, reward 0, no episode end: a leaf's priority in
+    pruning is its leaf score alone."""
+
+    episode_length = 100
+
+    def reset(self, key):
+        x = jax.random.normal(key, ())
+        return self._state(jnp.stack([x, x * x]), 0.0, 0, False, False)
+
+    def step(self, state, action):
+        x = state.obs[0] + action[0]
+        return self._state(jnp.stack([x, x * x]), 0.0, state.step + 1, False, False)
+
+
+def test_pruning_inside_ppo_keeps_the_leaves_of_highest_leaf_score():
+    """The value leaf scaled by 10^6 dominates the Gumbel noise of pruning: a (3, 4) tree pruned to
+    6 keeps exactly the 6 of the unpruned tree's 12 leaves (same key, same actions) whose critic
+    value is highest."""
+    task = Chain()
+    pruned, full = (PPO(_cfg(2, branching=[3, 4], max_width=w, leaf="value"), task=task) for w in (6, 0))
+    ts = jax.jit(pruned.init)(jax.random.key(0))
+    dense = ts.params["critic"]["params"]["MLP_0"]
+    last = sorted(dense, key=lambda n: int(n.split("_")[1]))[-1]
+    scaled = {k: 1e6 * v for k, v in dense[last].items()}
+    params = {**ts.params, "critic": {"params": {"MLP_0": {**dense, last: scaled}}}}
+    states = jax.tree.map(lambda x: x[:4], ts.env.env)
+    key = jax.random.key(3)
+    small = jax.device_get(jax.jit(pruned.expand_trees)(params, ts.obs_stats, states, key))
+    big = jax.device_get(jax.jit(full.expand_trees)(params, ts.obs_stats, states, key))
+    assert small.leaf_obs.shape == (4, 6, 2) and big.leaf_obs.shape == (4, 12, 2)
+    w = np.asarray(full.value(params, ts.obs_stats.normalize(big.leaf_obs)))
+    for e in range(4):
+        order = np.argsort(-w[e])
+        assert w[e, order[5]] - w[e, order[6]] > 30, "a clear gap between kept and dropped leaves"
+        kept = {tuple(np.round(o, 5)) for o in small.leaf_obs[e]}
+        assert kept == {tuple(np.round(o, 5)) for o in big.leaf_obs[e, order[:6]]}
+        np.testing.assert_array_equal(np.sort(small.leaf_candidate[e]),
+                                      np.sort(big.leaf_candidate[e, order[:6]]))
