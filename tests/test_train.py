@@ -46,20 +46,98 @@ def test_run_directory_contents(full_run):
         "ckpt_00000002.msgpack", "ckpt_00000004.msgpack", "ckpt_00000006.msgpack"]
 
 
+TIMING = {"time", "sps"}  # wall-clock fields of the logged records; everything else is computed
+
+
+def _final_state(run_dir):
+    """(name, metadata but its time, (path, numpy array) of every leaf) of the newest checkpoint."""
+    path = checkpoint.find(run_dir / "checkpoints")
+    template = train.Trainer.for_config(train.load_run_config(run_dir)).template()
+    state, meta = checkpoint.load(path, template)
+    leaves = [(jax.tree_util.keystr(p), np.asarray(jax.random.key_data(x)
+                                                    if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+                                                    else x))
+              for p, x in jax.tree_util.tree_flatten_with_path(state)[0]]
+    return path.name, {k: v for k, v in meta.items() if k != "time"}, leaves
+
+
+def assert_same_run(want_dir, got_dir):
+    """Every logged train and eval record of two runs, bit for bit (but their timings), and every
+    array of their final checkpoints (parameters, optimiser state, normaliser, env states, keys,
+    episode returns, iteration count).
+
+    Bitwise equality rests on both runs executing the same executables: a resume in the same
+    process reuses the first run's (`Trainer.for_config`); a resuming process compiles the same
+    HLO, with the same XLA flags on the same device, to the same executable (or loads it from the
+    persistent cache). Other XLA flags or another device may change the last bits."""
+    want, got = train.read_metrics(want_dir), train.read_metrics(got_dir)
+    assert [(r["kind"], r["iteration"], r.get("mode")) for r in got] == [
+        (r["kind"], r["iteration"], r.get("mode")) for r in want]
+    for a, b in zip(want, got, strict=True):
+        assert set(b) == set(a)
+        for k in [k for k in a if k not in TIMING]:
+            np.testing.assert_array_equal(b[k], a[k], err_msg=f"{a['kind']} {a.get('mode', '')} "
+                                                               f"iteration {a['iteration']} {k}")
+    (want_name, want_meta, want_leaves), (got_name, got_meta, got_leaves) = map(
+        _final_state, (want_dir, got_dir))
+    assert (got_name, got_meta) == (want_name, want_meta)
+    assert [p for p, _ in got_leaves] == [p for p, _ in want_leaves]
+    for (path, a), (_, b) in zip(want_leaves, got_leaves, strict=True):
+        np.testing.assert_array_equal(b, a, err_msg=f"final checkpoint {path}")
+
+
 def test_resume_reproduces_uninterrupted_run(full_run, tmp_path):
+    """Stopped right after a checkpoint and resumed: the same run, bit for bit."""
     out = tmp_path / "resumed"
     train.train(_cfg(), out, progress=False, stop_after=3)   # killed after iteration 3 ...
     assert checkpoint.find(out / "checkpoints").name == "ckpt_00000003.msgpack"
     train.train(_cfg(), out, progress=False, resume=True)     # ... and continued
-    keys = ["loss", "pg_loss", "v_loss", "entropy", "approx_kl", "reward_mean", "grad_norm"]
-    want, got = _train_rows(full_run), _train_rows(out)
-    assert [r["iteration"] for r in got] == [1, 2, 3, 4, 5, 6]
-    for a, b in zip(want, got, strict=True):
-        for k in keys:
-            np.testing.assert_allclose(b[k], a[k], rtol=1e-6, err_msg=f"iteration {a['iteration']} {k}")
-    ev_want = [r["return_mean"] for r in train.read_metrics(full_run) if r["kind"] == "eval"]
-    ev_got = [r["return_mean"] for r in train.read_metrics(out) if r["kind"] == "eval"]
-    np.testing.assert_allclose(ev_got, ev_want, rtol=1e-6)
+    assert [r["iteration"] for r in _train_rows(out)] == [1, 2, 3, 4, 5, 6]
+    assert_same_run(full_run, out)
+
+
+# The compiled sizes of tests/test_eval_record.py's `tree_run` (its TINY + TREE; the keys that
+# differ only steer the host loop): its training iteration is the same executable.
+TREE = ["tree.depth=1", "tree.branching=[4]", "train.total_env_steps=256"]
+
+
+@pytest.fixture
+def tree_compiles():
+    """Compile without writing the persistent cache (reads still hit it), for this test only: see
+    `no_cache_writes` in tests/conftest.py (module-scoped there, so it would cover the rest of this
+    module)."""
+    before = jax.config.jax_persistent_cache_min_compile_time_secs
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1e9)
+    yield
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", before)
+
+
+def test_tree_policy_resume_reproduces_uninterrupted_run(tree_compiles, tmp_path, monkeypatch):
+    """A depth-1 SoftTreeMax run, evaluated every 2 iterations, killed while it trains past its
+    checkpoint (records of an iteration after it are in the log) and resumed: the same run, bit
+    for bit."""
+    cfg = config.load("pendulum-swingup", overrides=[*TINY, *TREE], preset="none")
+    assert cfg.num_iterations == 4 and cfg.eval.every == cfg.train.checkpoint_every == 2
+    train.train(cfg, tmp_path / "full", progress=False)
+
+    run_iteration = train.Trainer.run_iteration
+
+    def killed_in_iteration_4(self, ts):
+        if int(ts.iteration[0]) == 3:
+            raise KeyboardInterrupt
+        return run_iteration(self, ts)
+
+    out = tmp_path / "resumed"
+    with monkeypatch.context() as m, pytest.raises(KeyboardInterrupt):
+        m.setattr(train.Trainer, "run_iteration", killed_in_iteration_4)
+        train.train(cfg, out, progress=False)
+    assert [p.name for p in checkpoint.list_checkpoints(out / "checkpoints")] == ["ckpt_00000002.msgpack"]
+    assert [r["iteration"] for r in _train_rows(out)] == [1, 2, 3]
+    train.train(cfg, out, progress=False, resume=True)
+    assert [r["iteration"] for r in _train_rows(out)] == [1, 2, 3, 4]
+    assert [(r["iteration"], r["mode"]) for r in train.read_metrics(out) if r["kind"] == "eval"] == [
+        (2, "mean"), (2, "sample"), (4, "mean"), (4, "sample")]
+    assert_same_run(tmp_path / "full", out)
 
 
 def test_iterations_per_call_logs_the_same_run(full_run, tmp_path):
