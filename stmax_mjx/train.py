@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import os
 import pathlib
 import shutil
 import sys
@@ -195,6 +196,9 @@ class MetricsLog:
     def write(self, record: dict[str, Any]) -> None:
         with open(self.dir / self.JSONL, "a") as f:
             f.write(json.dumps(record) + "\n")
+        self._write_csv(record)
+
+    def _write_csv(self, record: dict[str, Any]) -> None:
         name = self.EVAL_CSV if record["kind"] == "eval" else self.TRAIN_CSV
         row = {k: v for k, v in record.items() if not isinstance(v, list)}
         path = self.dir / name
@@ -206,13 +210,20 @@ class MetricsLog:
             w.writerow(row)
 
     def truncate(self, iteration: int) -> None:
-        """Drop records after ``iteration`` (a resumed run recomputes them)."""
-        records = read_metrics(self.dir)
-        for name in (self.JSONL, self.TRAIN_CSV, self.EVAL_CSV):
+        """Drop records after ``iteration`` (a resumed run recomputes them). metrics.jsonl is
+        replaced atomically, then the CSVs are rebuilt from it: a process killed meanwhile keeps
+        every record up to ``iteration``, and the next resume rebuilds the CSVs again."""
+        records = [r for r in read_metrics(self.dir) if r["iteration"] <= iteration]
+        tmp = self.dir / f".{self.JSONL}.tmp-{os.getpid()}"
+        with open(tmp, "w") as f:
+            f.write("".join(json.dumps(r) + "\n" for r in records))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.dir / self.JSONL)
+        for name in (self.TRAIN_CSV, self.EVAL_CSV):
             (self.dir / name).unlink(missing_ok=True)
         for r in records:
-            if r["iteration"] <= iteration:
-                self.write(r)
+            self._write_csv(r)
 
 
 def read_metrics(run_dir: pathlib.Path | str) -> list[dict[str, Any]]:

@@ -242,6 +242,29 @@ def test_interrupted_write_leaves_last_checkpoint_loadable(full_run, tmp_path, m
     checkpoint.load(checkpoint.find(ck), template)
 
 
+def test_resume_killed_while_dropping_records_keeps_the_earlier_ones(tmp_path, monkeypatch):
+    """A resume drops the records after its checkpoint; killed while it does, it keeps every record
+    up to the checkpoint, and the next resume rebuilds the CSVs from them."""
+    import csv
+
+    log = train.MetricsLog(tmp_path)
+    records = [{"kind": "train", "iteration": i, "loss": i / 7} for i in (1, 2, 3)]
+    records.insert(2, train.eval_record(np.arange(4.0).reshape(2, 2), "mean", 2, 128, 1.5))
+    for r in records:
+        log.write(r)
+    with monkeypatch.context() as m, pytest.raises(KeyboardInterrupt):
+        m.setattr(csv.DictWriter, "writerow", lambda *a: (_ for _ in ()).throw(KeyboardInterrupt))
+        log.truncate(2)  # killed while it writes the CSVs
+    assert train.read_metrics(tmp_path) == records[:3]
+    log.truncate(2)
+    assert train.read_metrics(tmp_path) == records[:3]
+    with open(tmp_path / "metrics.csv") as f:
+        rows = [(int(r["iteration"]), float(r["loss"])) for r in csv.DictReader(f)]
+    assert rows == [(1, 1 / 7), (2, 2 / 7)]
+    with open(tmp_path / "eval.csv") as f:
+        assert [float(r["return_mean"]) for r in csv.DictReader(f)] == [1.5]
+
+
 def test_cli_errors_are_one_line(tmp_path, capsys):
     assert cli.main(["train", "cartpole-flip", "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
