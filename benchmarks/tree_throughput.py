@@ -4,7 +4,7 @@ agent decisions per second of training, and memory, by depth and width.
 For each task and tree shape (``--branchings``, each also with ``--max-widths`` where pruning changes
 it) it measures, side by side in one run:
 
-* **expansion**: ``jit(ppo.expand_trees)`` over E root states (``--envs``) -- proposal network at
+* **expansion**: ``jit(TreePolicy.expand)`` over E root states (``--envs``) -- proposal network at
   every node, one batched ``task.step`` per level, pruning -- against **bare physics**: the same
   levels as plain ``vmap(mjx.step)`` of ``task.model``, ``n_substeps`` per edge, on the same batch
   (level ``l`` steps ``E x width_{l-1} x b_l`` states, copied from the previous level and, where the
@@ -13,9 +13,9 @@ it) it measures, side by side in one run:
   fraction of the physical limit the expansion reaches (target >= 0.8). Two more variants split
   the difference: **task step**, the same levels as plain batched ``task.step`` (physics plus
   observation, reward and termination; no network, no tree), and **vmapped step**, the expansion
-  with ``flat_step=False`` (the per-root step vmapped over envs instead of one call on the
-  flattened batch). The timed runs of all four alternate and the best of each is reported;
-  compilation is timed separately.
+  with the per-root step vmapped over envs instead of one call on the flattened batch
+  (`TreePolicy.node_step` replaced by ``vmap(task.step)``). The timed runs of all four alternate
+  and the best of each is reported; compilation is timed separately.
 * **training**: ``jit(ppo.iteration)`` with that tree (collect ``T = ppo.num_steps`` decisions of E
   envs, then the PPO epochs): agent decisions per second ``E x T / time``, and, for reference, the
   same for depth 0 (plain PPO) once per task. ``--no-train`` skips it.
@@ -41,7 +41,7 @@ epochs on CPU). A table goes to stdout, JSON to ``--out`` after every row.
 from __future__ import annotations
 
 import argparse
-import functools
+import copy
 import json
 import pathlib
 import sys
@@ -196,14 +196,15 @@ def row_functions(name: str, branching: tuple[int, ...], max_width: int, envs: i
                            "behaviour": cfg.tree.behaviour, "leaf": cfg.tree.leaf}
     fns: dict[str, tuple[Any, tuple]] = {}
     if depth:
-        shape = ppo.shape
+        shape = ppo.policy.shape
         row.update(edges=shape.edges, widths=list(shape.widths()), leaves=shape.num_leaves,
                    physics_steps_per_decision=(shape.edges + 1) * task.n_substeps)
         states, key = ts.env.env, jax.random.key(1)
-        fns["tree"] = (jax.jit(ppo.expand_trees), (ts.params, ts.obs_stats, states, key))
+        fns["tree"] = (jax.jit(ppo.policy.expand), (ts.params, ts.obs_stats, states, key))
         if split:
-            fns["nested"] = (jax.jit(functools.partial(ppo.expand_trees, flat_step=False)),
-                             fns["tree"][1])
+            nested = copy.copy(ppo.policy)
+            nested.node_step = jax.vmap(task.step)
+            fns["nested"] = (jax.jit(nested.expand), fns["tree"][1])
             fns["task"] = (task_levels(task, shape), (states, key))
         fns["mjx"] = (bare_physics(task, shape), (states.data, key))
     if train:

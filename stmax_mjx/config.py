@@ -18,6 +18,11 @@ from typing import Any, Literal
 
 import yaml
 
+from stmax_mjx.softtreemax import VARIANTS
+from stmax_mjx.tree import BEHAVIOURS, TreeShape, TreeShapeError
+
+# Leaf scores W: a learned head, the critic without policy gradient, or the critic with it.
+LEAVES = ("learned", "value", "value_pg")
 CONFIG_DIR = pathlib.Path(__file__).resolve().parents[1] / "configs"
 PRESETS = ("cpu", "gpu")
 
@@ -119,11 +124,11 @@ class TreeConfig:
     branching: tuple[int, ...] = (8,)
     """Widths [K, b_2, ..., b_d]: K root candidates, each level-l node copied b_l times. A list
     shorter than depth is padded with its last entry."""
-    variant: Literal["C", "E"] = "C"
+    variant: Literal[VARIANTS] = "C"
     """C-SoftTreeMax (logit = scaled mean leaf return) or E- (log mean exp)."""
-    behaviour: Literal["proposal", "gaussian", "uniform"] = "proposal"
+    behaviour: Literal[BEHAVIOURS] = "proposal"
     """Actions below the root: samples of the proposal, parent action + Gaussian noise, or uniform."""
-    leaf: Literal["learned", "value", "value_pg"] = "value"
+    leaf: Literal[LEAVES] = "value"
     """Leaf score W: its own learned head, the critic (no policy gradient), or the critic with it."""
     max_width: int = 0
     """Prune levels wider than this many nodes (0: no pruning)."""
@@ -166,10 +171,6 @@ class Config:
     def batch_size(self) -> int:
         """Transitions per iteration and seed (E * T)."""
         return self.env.num_envs * self.ppo.num_steps
-
-    @property
-    def minibatch_size(self) -> int:
-        return self.batch_size // self.ppo.num_minibatches
 
     @property
     def num_iterations(self) -> int:
@@ -409,25 +410,22 @@ def validate(cfg: Config) -> None:
             raise ConfigError(f"{key}: must be a non-empty list of positive sizes, got {list(sizes)}")
     t = cfg.tree
     if t.depth > 0:
-        if not t.branching or any(b < 1 for b in t.branching):
-            raise ConfigError(f"tree.branching: must be a non-empty list of widths >= 1, "
-                              f"got {list(t.branching)}")
         if len(t.branching) > t.depth:
             raise ConfigError(f"tree.branching: {len(t.branching)} widths for depth {t.depth}")
+        try:
+            TreeShape(t.shape_branching() if t.branching else (), t.behaviour, t.max_width,
+                      t.gaussian_sigma, t.mean_candidate)
+        except TreeShapeError as e:
+            raise ConfigError(f"tree.{e.key}: {e.message}") from None
         if t.branching[0] < 2:
             raise ConfigError(f"tree.branching: needs K >= 2 root candidates, got {t.branching[0]}")
-        if t.max_width and t.max_width < t.branching[0]:
-            raise ConfigError(f"tree.max_width: {t.max_width} is below the {t.branching[0]} "
-                              "root candidates")
         if not cfg.ppo.gamma > 0:
             raise ConfigError(f"ppo.gamma: must be > 0 with a tree (its logits scale by gamma^-depth), "
                               f"got {cfg.ppo.gamma}")
         if not t.beta_init > 0:
             raise ConfigError(f"tree.beta_init: must be > 0, got {t.beta_init}")
-        if not t.gaussian_sigma > 0:
-            raise ConfigError(f"tree.gaussian_sigma: must be > 0, got {t.gaussian_sigma}")
-        if t.candidate_ent_coef < 0 or t.max_width < 0:
-            raise ConfigError("tree.candidate_ent_coef and tree.max_width must be >= 0")
+        if t.candidate_ent_coef < 0:
+            raise ConfigError(f"tree.candidate_ent_coef: must be >= 0, got {t.candidate_ent_coef}")
         check_tree_memory(cfg)
 
 
@@ -438,7 +436,6 @@ def tree_memory_bytes(cfg: Config) -> int:
     import jax
 
     import tasks
-    from stmax_mjx.tree import TreeShape
 
     task = tasks.load(cfg.task)
     obs, act = task.obs_size, task.action_size
@@ -457,8 +454,6 @@ def check_tree_memory(cfg: Config) -> None:
     need = tree_memory_bytes(cfg)
     budget = cfg.tree.memory_budget_gb * 2**30
     if need > budget:
-        from stmax_mjx.tree import TreeShape
-
         leaves = TreeShape(cfg.tree.shape_branching(), max_width=cfg.tree.max_width).num_leaves
         raise ConfigError(
             f"tree.memory_budget_gb: the tree needs {need / 2**30:.1f} GiB (stored context "

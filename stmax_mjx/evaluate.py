@@ -6,12 +6,12 @@
 
 All access to the trained policy goes through `Policy` (`load_policy` builds it): ``act_fn(mode)``
 is a pure, jittable ``(params, obs, key, state) -> (action, extras)`` of the *raw* observation (the
-run's observation normaliser is applied inside) and the task `State` the observation came from.
-A depth-0 (Gaussian PPO) policy ignores ``state`` and returns no extras. A SoftTreeMax policy
-(``tree.depth > 0``) expands its tree from ``state`` with `PPO.act_tree` (``needs_state`` is then
-true: the dm-control backend builds the state with `Task.state_from_dm_control`; the tree reads the
-observation from ``state``) and returns per-step extras, which the recorder stores and evaluation
-averages:
+run's observation normaliser is applied inside) and the task `State` the observation came from,
+through the run's `stmax_mjx.policies` policy (``Policy.model``). A depth-0 (Gaussian PPO) policy
+ignores ``state`` and returns no extras. A SoftTreeMax policy (``tree.depth > 0``) expands its tree
+from ``state`` (``needs_state`` is then true: the dm-control backend builds the state with
+`Task.state_from_dm_control`; the tree reads the observation from ``state``) and returns per-step
+extras, which the recorder stores and evaluation averages:
 
     candidate_actions (K, A)   the root candidates
     candidate_weights (K,)     their probabilities softmax(l) (sum to 1)
@@ -35,14 +35,13 @@ import numpy as np
 
 import tasks
 from stmax_mjx import checkpoint as ckpt
-from stmax_mjx import networks, softtreemax
+from stmax_mjx import policies, train
 from stmax_mjx.config import Config
-from stmax_mjx.ppo import PPO
-from stmax_mjx.train import RunError, Trainer, load_run_config
+from stmax_mjx.ppo import episode_returns
+from stmax_mjx.train import RunError, load_run_config
 
-MODES = ("sample", "mean", "argmax")
+MODES = policies.MODES
 BACKENDS = ("mjx", "dm_control")
-_EVAL_SEED_OFFSET = 2_000_003  # evaluation keys differ from training's and from train-time evals
 
 # Compiled functions, shared by every policy of one config: {(cfg, what, mode, ...): jitted fn}.
 _COMPILED: dict[tuple, Callable] = {}
@@ -84,13 +83,14 @@ class Policy:
         return self.cfg.tree.depth
 
     @property
-    def needs_state(self) -> bool:
-        """The policy needs the MJX `State` (SoftTreeMax expands a tree from it), not only obs."""
-        return self.depth > 0
+    def model(self) -> policies.BasePolicy:
+        """The run's policy (`stmax_mjx.policies`), built from its config."""
+        return _model(self.cfg)
 
     @property
-    def label(self) -> str:
-        return f"{self.task.name} depth={self.depth}"
+    def needs_state(self) -> bool:
+        """The policy needs the MJX `State` (SoftTreeMax expands a tree from it), not only obs."""
+        return self.model.needs_state
 
     @property
     def control_timestep(self) -> float:
@@ -100,81 +100,46 @@ class Policy:
         """(mode actually run, a note to show the user or None)."""
         if mode not in MODES:
             raise EvalError(f"--mode {mode!r}: expected one of {', '.join(MODES)}")
-        if mode == "argmax" and self.depth == 0:
-            return "mean", ("mode argmax is SoftTreeMax's (most likely candidate); this is a depth-0 "
-                            "Gaussian policy, whose most likely action is its mean: ran mode mean")
+        if mode not in self.model.modes:
+            ran = self.model.deterministic_mode
+            return ran, (f"mode {mode} is SoftTreeMax's (most likely candidate); this is a depth-0 "
+                         f"Gaussian policy, whose most likely action is its mean: ran mode {ran}")
         return mode, None
 
     def act_fn(self, mode: str) -> ActFn:
-        """Pure ``(params, obs, key, state) -> (action, extras)``; ``obs`` raw, (..., obs_size)."""
+        """Pure ``(params, obs, key, state) -> (action, extras)``; ``obs`` raw, (obs_size,) or
+        (N, obs_size), ``state`` the task `State` it came from (unbatched or (N,); only read by a
+        policy that `needs_state`)."""
         mode, _ = self.resolve_mode(mode)
-        ppo = _ppo(self.cfg)
-        if self.depth > 0:
-            return _tree_act_fn(ppo, mode)
-        lo, hi = self.task.action_low, self.task.action_high
+        model = self.model
 
         def act(params: Any, obs: jax.Array, key: jax.Array, state: Any = None
                 ) -> tuple[jax.Array, dict[str, jax.Array]]:
-            del state
-            mean, std = ppo.policy(params["net"], ppo._norm(params["obs_stats"], obs))
-            u = mean if mode == "mean" else mean + std * jax.random.normal(key, mean.shape)
-            return networks.squash(u, lo, hi), {}
+            if model.needs_state and state is None:
+                raise EvalError("a SoftTreeMax policy needs the task state to expand its tree")
+            single = obs.ndim == 1
+            if single:
+                obs = obs[None]
+                state = None if state is None else jax.tree.map(lambda x: x[None], state)
+            out = model.act(params["net"], params["obs_stats"], obs, state, key, mode)
+            action, extras = out.action, out.extras
+            if single:
+                action, extras = action[0], {k: v[0] for k, v in extras.items()}
+            return action, extras
 
         return act
 
-    def act(self, obs: jax.Array, key: jax.Array, mode: str = "mean", state: Any = None
-            ) -> tuple[jax.Array, dict[str, jax.Array]]:
-        """Action for raw ``obs`` (not jitted; for one-off use)."""
-        return self.act_fn(mode)(self.params, obs, key, state)
-
     def describe(self) -> dict[str, Any]:
-        out = {"task": self.task.name, "depth": self.depth, "run_dir": str(self.run_dir),
-               "checkpoint": str(self.checkpoint), "iteration": self.iteration,
-               "env_steps": self.env_steps, "seed_index": self.seed_index}
-        if self.depth > 0:
-            t, shape = self.cfg.tree, _ppo(self.cfg).shape
-            out["tree"] = {"branching": list(shape.branching), "variant": t.variant,
-                           "behaviour": t.behaviour, "leaf": t.leaf, "max_width": t.max_width,
-                           "edges": shape.edges, "leaves": shape.num_leaves,
-                           "physics_steps_per_decision": decision_cost(self)["physics_steps"]}
-        return out
+        return {"task": self.task.name, "run_dir": str(self.run_dir),
+                "checkpoint": str(self.checkpoint), "iteration": self.iteration,
+                "env_steps": self.env_steps, "seed_index": self.seed_index, **self.model.describe()}
 
 
-def decision_cost(policy: Policy) -> dict[str, int]:
-    """Cost of one agent decision: ``tree_edges`` agent steps (`TreeShape.edges` of the expansion,
-    plus the executed step) and ``physics_steps`` (that times ``task.n_substeps``)."""
-    edges = _ppo(policy.cfg).shape.edges if policy.depth > 0 else 0
-    return {"tree_edges": edges + 1, "physics_steps": (edges + 1) * policy.task.n_substeps}
-
-
-def _ppo(cfg: Config) -> PPO:
-    return Trainer.for_config(cfg).ppo
-
-
-def _tree_act_fn(ppo: PPO, mode: str) -> ActFn:
-    """SoftTreeMax `ActFn`: one tree per state with `PPO.act_tree` (``state`` unbatched or (N,))."""
-    edges = ppo.shape.edges + 1
-    substeps = ppo.task.n_substeps
-
-    def act(params: Any, obs: jax.Array, key: jax.Array, state: Any = None
-            ) -> tuple[jax.Array, dict[str, jax.Array]]:
-        del obs  # the tree starts from the state (whose observation it is)
-        if state is None:
-            raise EvalError("a SoftTreeMax policy needs the task state to expand its tree")
-        single = state.obs.ndim == 1
-        states = jax.tree.map(lambda x: x[None], state) if single else state
-        action, tree, choice, _, logits = ppo.act_tree(params["net"], params["obs_stats"], states, key,
-                                                       mode)
-        batch = logits.shape[:-1]
-        extras = {"candidate_actions": tree.candidates, "candidate_weights": jax.nn.softmax(logits),
-                  "chosen_candidate": choice, "entropy": softtreemax.entropy(logits),
-                  "tree_edges": jnp.full(batch, edges, jnp.float32),
-                  "physics_steps": jnp.full(batch, edges * substeps, jnp.float32)}
-        if single:
-            action, extras = action[0], {k: v[0] for k, v in extras.items()}
-        return action, extras
-
-    return act
+def _model(cfg: Config) -> policies.BasePolicy:
+    key = (cfg, "policy")
+    if key not in _COMPILED:
+        _COMPILED[key] = policies.make(cfg, tasks.load(cfg.task))
+    return _COMPILED[key]
 
 
 def load_policy(run_dir: pathlib.Path | str, checkpoint: int | None = None,
@@ -197,7 +162,7 @@ def load_policy(run_dir: pathlib.Path | str, checkpoint: int | None = None,
         raise EvalError(f"--seed-index {seed_index}: the run has {n} seed(s) (0..{n - 1})")
     key = (cfg, "template")
     if key not in _COMPILED:
-        _COMPILED[key] = Trainer.for_config(cfg).template()
+        _COMPILED[key] = train.template(cfg)
     ts, meta = ckpt.load(path, _COMPILED[key], expect={"task": cfg.task, "num_seeds": n})
     one = jax.tree.map(lambda x: x[seed_index], {"net": ts.params, "obs_stats": ts.obs_stats})
     return Policy(cfg=cfg, task=tasks.load(cfg.task), params=one, run_dir=run_dir, checkpoint=path,
@@ -211,7 +176,10 @@ def check_episodes(episodes: int) -> None:
 
 
 def episode_keys(seed: int, episodes: int) -> jax.Array:
-    return jax.random.split(jax.random.key(seed + _EVAL_SEED_OFFSET), episodes)
+    """Keys of ``stmax eval`` / ``stmax record`` episodes: a stream of their own, apart from
+    training's and from train-time evaluation's (`train.eval_keys`)."""
+    base = jax.random.fold_in(jax.random.key(seed + train.EVAL_SEED_OFFSET), 1)
+    return jax.random.split(base, episodes)
 
 
 # -- MJX rollouts ------------------------------------------------------------------------------------
@@ -242,23 +210,19 @@ def rollout_fn(policy: Policy, mode: str, num_steps: int, collect: bool) -> Call
         k_reset, k_act = jax.random.split(key)
         state0 = task.reset(k_reset)
 
-        def body(carry, k):
-            state, ret, alive = carry
-            action, extras = act(params, state.obs, k, state)
-            nxt = task.step(state, action)
-            reward = jnp.where(alive, nxt.reward, 0.0)
-            out = {"alive": alive}
-            if collect:
-                out.update(observations=state.obs, actions=action, rewards=reward, extras=extras,
-                           **physics(nxt))
-            else:
-                out["extras"] = {k: v for k, v in extras.items()
-                                 if jnp.ndim(v) == 0 and k != "chosen_candidate"}
-            return (nxt, ret + reward, alive & ~nxt.done), out
+        def policy_step(state, k):
+            return act(params, state.obs, k, state)
 
-        carry0 = (state0, jnp.zeros((), jnp.float32), jnp.ones((), bool))
-        (_, ret, _), ys = jax.lax.scan(body, carry0, jax.random.split(k_act, num_steps))
-        out = {"returns": ret, "lengths": jnp.sum(ys.pop("alive")), **ys}
+        def per_step(state, action, nxt, extras, reward):
+            if collect:
+                return dict(observations=state.obs, actions=action, rewards=reward, extras=extras,
+                            **physics(nxt))
+            return {"extras": {k: v for k, v in extras.items()
+                               if jnp.ndim(v) == 0 and k != "chosen_candidate"}}
+
+        ret, alive, ys = episode_returns(policy_step, task.step, state0,
+                                         jax.random.split(k_act, num_steps), per_step)
+        out = {"returns": ret, "lengths": jnp.sum(alive), **ys}
         if collect:
             out.update({f"{k}_0": v for k, v in physics(state0).items()}, aux=state0.aux)
         else:
@@ -385,5 +349,5 @@ def format_result(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["BACKENDS", "MODES", "EvalError", "Policy", "decision_cost", "evaluate",
+__all__ = ["BACKENDS", "MODES", "EvalError", "Policy", "evaluate",
            "evaluate_dm_control", "evaluate_mjx", "format_result", "load_policy", "rollout_fn"]

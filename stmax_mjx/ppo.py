@@ -11,6 +11,7 @@ with global-norm gradient clipping and Adam. ``jax.vmap(ppo.iteration)`` trains 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -19,10 +20,10 @@ import optax
 from flax import struct
 
 import tasks
-from stmax_mjx import networks, softtreemax
-from stmax_mjx.config import Config
+from stmax_mjx import policies
+from stmax_mjx.config import Config, PPOConfig
 from stmax_mjx.normalize import RunningStats
-from stmax_mjx.tree import Tree, TreeShape, expand, flat_batched
+from stmax_mjx.policies import BasePolicy
 from tasks.batched import BatchedEnv, BatchState
 
 
@@ -56,12 +57,8 @@ class Transition:
     Attributes:
       obs: (T, E, D) normalised observation the action was chosen at.
       raw_obs: (T, E, D) the same, unnormalised (to update the normaliser).
-      u: (T, E, A) pre-squash action (depth 0; None for SoftTreeMax).
-      tree: SoftTreeMax tree context (depth > 0, else None): `Tree` with leaves (T, E, ...), its
-        ``leaf_obs`` normalised as at acting time.
-      choice: (T, E) int32 executed candidate k* (depth > 0, else None).
-      log_prob: (T, E) log-probability of the executed action (depth 0) or of k* (depth > 0) under
-        the acting policy.
+      record: the policy's record of each decision (`policies.Act.record`), read by its ``terms``.
+      log_prob: (T, E) log-probability of each decision under the acting policy.
       value: (T, E) critic at ``obs``.
       next_value: (T, E) critic at the observation the step reached (the final one if it ended).
       reward: (T, E) scaled reward.
@@ -71,9 +68,7 @@ class Transition:
 
     obs: jax.Array
     raw_obs: jax.Array
-    u: jax.Array | None
-    tree: Tree | None
-    choice: jax.Array | None
+    record: Any
     log_prob: jax.Array
     value: jax.Array
     next_value: jax.Array
@@ -112,24 +107,71 @@ def gae(
     return adv, adv + value
 
 
-class PPO:
-    """Static parts of training (config, task, networks, optimiser); the methods are pure
-    functions of their arguments (``self`` is never mutated), so they jit and vmap."""
+def loss(policy: BasePolicy, params: dict[str, Any], mb: dict[str, Any], cfg: PPOConfig
+         ) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """The clipped PPO loss of one minibatch and its metrics.
 
-    def __init__(self, cfg: Config, task: tasks.Task | None = None):
+    ``mb``: ``obs`` (B, D) normalised, ``record`` (the policy's records), ``log_prob`` (B,) at
+    acting time, ``advantage`` (B,), ``target`` (B,) value targets. The policy scores its records
+    (`BasePolicy.terms`); the loss is
+    ``pg_loss + vf_coef * v_loss - ent_coef * entropy - bonus`` (the bonus is the policy's own).
+    """
+    terms = policy.terms(params, mb["obs"], mb["record"])
+    log_ratio = terms.log_prob - mb["log_prob"]
+    ratio = jnp.exp(log_ratio)
+    adv = mb["advantage"]
+    if cfg.normalize_advantages:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    pg_loss = -jnp.mean(jnp.minimum(ratio * adv,
+                                    jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
+    v_loss = 0.5 * jnp.mean((policy.value(params, mb["obs"]) - mb["target"]) ** 2)
+    total = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * terms.entropy - terms.bonus
+    return total, {
+        **terms.metrics,
+        "loss": total,
+        "pg_loss": pg_loss,
+        "v_loss": v_loss,
+        "entropy": terms.entropy,
+        "approx_kl": jnp.mean((ratio - 1) - log_ratio),
+        "clip_frac": jnp.mean(jnp.abs(ratio - 1) > cfg.clip_eps),
+    }
+
+
+def episode_returns(policy_step: Callable, env_step: Callable, state: Any, keys: jax.Array,
+                    collect: Callable | None = None) -> tuple[jax.Array, jax.Array, Any]:
+    """Roll one batch of episodes (or one episode) forward for ``len(keys)`` steps.
+
+    ``policy_step(state, key) -> (action, extras)``, ``env_step(state, action) -> state``; rewards
+    count while the episode is alive (until the first ``done``). ``collect(state, action, next,
+    extras, reward)`` gives per-step outputs. Returns (returns, alive at each step (T, ...),
+    collected (T, ...) or None).
+    """
+
+    def body(carry, k):
+        state, ret, alive = carry
+        action, extras = policy_step(state, k)
+        nxt = env_step(state, action)
+        reward = jnp.where(alive, nxt.reward, 0.0)
+        out = collect(state, action, nxt, extras, reward) if collect is not None else None
+        return (nxt, ret + reward, alive & ~nxt.done), (alive, out)
+
+    batch = state.reward.shape
+    carry0 = (state, jnp.zeros(batch, jnp.float32), jnp.ones(batch, bool))
+    (_, ret, _), (alive, out) = jax.lax.scan(body, carry0, keys)
+    return ret, alive, out
+
+
+class PPO:
+    """Static parts of training (config, task, policy, optimiser); the methods are pure
+    functions of their arguments (``self`` is never mutated), so they jit and vmap.
+
+    ``policy``: the policy to train (default: `policies.make` of the config)."""
+
+    def __init__(self, cfg: Config, task: tasks.Task | None = None, policy: BasePolicy | None = None):
         self.cfg = cfg
         self.task = task if task is not None else tasks.load(cfg.task)
-        net = cfg.network
         self.env = BatchedEnv(self.task, cfg.env.num_envs, cfg.env.reset_pool or None)
-        self.actor = networks.Actor(net.policy_hidden, self.task.action_size, net.activation,
-                                    net.init_log_std, net.min_std, net.state_dependent_std)
-        self.critic = networks.Critic(net.value_hidden, net.activation)
-        t = cfg.tree
-        self.depth = t.depth
-        self.shape = (TreeShape(t.shape_branching(), t.behaviour, t.max_width, t.gaussian_sigma,
-                                t.mean_candidate) if t.depth else None)
-        self.leaf_net = (networks.Critic(t.leaf_hidden, net.activation)
-                         if t.depth and t.leaf == "learned" else None)
+        self.policy = policy if policy is not None else policies.make(cfg, self.task)
         p = cfg.ppo
         steps = cfg.num_iterations * p.num_epochs * p.num_minibatches
         lr = (optax.linear_schedule(p.learning_rate, 0.0, steps)
@@ -137,102 +179,9 @@ class PPO:
         self.optimizer = optax.chain(optax.clip_by_global_norm(p.max_grad_norm),
                                      optax.adam(lr, eps=1e-5))
 
-    # -- policy -------------------------------------------------------------------------------
-
-    def _norm(self, stats: RunningStats, obs: jax.Array) -> jax.Array:
-        return stats.normalize(obs) if self.cfg.ppo.normalize_obs else obs
-
-    def policy(self, params: dict[str, Any], obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """(mean, std) of the pre-squash Gaussian at normalised ``obs``."""
-        return self.actor.apply(params["actor"], obs)
-
-    def act(self, params: dict[str, Any], obs: jax.Array, key: jax.Array,
-            mode: str = "sample") -> tuple[jax.Array, jax.Array, jax.Array]:
-        """Action for normalised ``obs`` (..., D): (action, u, log_prob).
-
-        ``mode``: ``sample`` draws from the policy; ``mean`` executes the squashed mean.
-        """
-        mean, std = self.policy(params, obs)
-        u = mean if mode == "mean" else mean + std * jax.random.normal(key, mean.shape)
-        lo, hi = self.task.action_low, self.task.action_high
-        return networks.squash(u, lo, hi), u, networks.log_prob(u, mean, std, lo, hi)
-
-    def value(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
-        return self.critic.apply(params["critic"], obs)
-
-    # -- SoftTreeMax policy (depth > 0) ---------------------------------------------------------
-
-    def _propose(self, params: dict[str, Any], stats: RunningStats, obs_raw: jax.Array,
-                 key: jax.Array, mean: bool = False) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """Proposal samples at raw observations (N, D): (u, action, log_prob)."""
-        action, u, logp = self.act(params, self._norm(stats, obs_raw), key, "mean" if mean else "sample")
-        return u, action, logp
-
-    def leaf_score(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
-        """``W_theta`` at normalised observations: the learned head, or the critic (``value``:
-        without policy gradient, ``value_pg``: with it)."""
-        if self.leaf_net is not None:
-            return self.leaf_net.apply(params["leaf"], obs)
-        v = self.value(params, obs)
-        return jax.lax.stop_gradient(v) if self.cfg.tree.leaf == "value" else v
-
-    def beta(self, params: dict[str, Any]) -> jax.Array:
-        log_beta = params["log_beta"]
-        return jnp.exp(log_beta if self.cfg.tree.learn_beta else jax.lax.stop_gradient(log_beta))
-
-    def expand_trees(self, params: dict[str, Any], stats: RunningStats, states: tasks.State,
-                     key: jax.Array, flat_step: bool = True) -> Tree:
-        """Trees at a batch of root states (E,); leaves (E, ...), raw leaf observations.
-
-        ``flat_step``: each level's physics is one call on the flattened (E x nodes) batch
-        (`tree.flat_batched`); ``False`` vmaps the per-root step instead (same results, kept for
-        benchmarks/tree_throughput.py to compare)."""
-        step = jax.vmap(self.task.step)
-        if flat_step:
-            step = flat_batched(step)
-
-        def propose(obs, k, mean=False):
-            return self._propose(params, stats, obs, k, mean)
-
-        def score(obs):
-            return self.leaf_score(params, self._norm(stats, obs))
-
-        def one(state, k):
-            return expand(self.shape, step, state, k, propose, score, self.cfg.ppo.gamma,
-                          self.task.action_low, self.task.action_high, self.cfg.ppo.reward_scaling)
-
-        keys = jax.random.split(key, states.obs.shape[0])
-        return jax.vmap(one)(states, keys)
-
-    def tree_logits(self, params: dict[str, Any], tree: Tree) -> jax.Array:
-        """SoftTreeMax logits (..., K) of trees whose ``leaf_obs`` are normalised."""
-        w = self.leaf_score(params, tree.leaf_obs)
-        g = softtreemax.leaf_returns(tree.partial_return, tree.alive, w, self.cfg.ppo.gamma, self.depth)
-        return softtreemax.logits(g, tree.leaf_candidate, tree.valid, self.shape.num_candidates,
-                                  self.beta(params), self.cfg.ppo.gamma, self.depth, self.cfg.tree.variant)
-
-    def act_tree(self, params: dict[str, Any], stats: RunningStats, states: tasks.State,
-                 key: jax.Array, mode: str = "sample"):
-        """SoftTreeMax action at root states (E,): (action (E, A), tree with normalised leaf
-        observations, choice k* (E,), log pi(k*|s) (E,), logits (E, K))."""
-        k_tree, k_choice = jax.random.split(key)
-        tree = self.expand_trees(params, stats, states, k_tree)
-        tree = tree.replace(leaf_obs=self._norm(stats, tree.leaf_obs))
-        logits = self.tree_logits(params, tree)
-        choice, action = softtreemax.choose(logits, tree.candidates, k_choice, mode)
-        return action, tree, choice, softtreemax.log_prob(logits, choice), logits
-
-    # -- state --------------------------------------------------------------------------------
-
     def init(self, key: jax.Array) -> TrainState:
         k_actor, k_critic, k_env, k_next = jax.random.split(key, 4)
-        dummy = jnp.zeros((self.task.obs_size,), jnp.float32)
-        params = {"actor": self.actor.init(k_actor, dummy),
-                  "critic": self.critic.init(k_critic, dummy)}
-        if self.depth:
-            params["log_beta"] = jnp.log(jnp.asarray(self.cfg.tree.beta_init, jnp.float32))
-            if self.leaf_net is not None:
-                params["leaf"] = self.leaf_net.init(jax.random.fold_in(k_critic, 1), dummy)
+        params = self.policy.init(k_actor, k_critic)
         env = self.env.reset(k_env, stagger=self.cfg.env.stagger)
         stats = RunningStats.create(self.task.obs_size)
         if self.cfg.ppo.normalize_obs:
@@ -252,26 +201,22 @@ class PPO:
     def collect(self, ts: TrainState) -> tuple[TrainState, Transition, dict[str, jax.Array]]:
         """Roll out ``T`` steps of every env with the current policy."""
         key, k_roll = jax.random.split(ts.key)
+        pol = self.policy
 
         def body(carry, k):
             env, ep_ret, ret_sum, ret_cnt, nonfinite = carry
             obs_raw = env.env.obs
-            obs = self._norm(ts.obs_stats, obs_raw)
-            if self.depth:
-                action, tree, choice, logp, _ = self.act_tree(ts.params, ts.obs_stats, env.env, k)
-                u = None
-            else:
-                action, u, logp = self.act(ts.params, obs, k)
-                tree = choice = None
-            value = self.value(ts.params, obs)
-            env, info = self.env.step(env, action)
-            next_value = self.value(ts.params, self._norm(ts.obs_stats, info.obs))
+            obs = pol.normalize(ts.obs_stats, obs_raw)
+            act = pol.act(ts.params, ts.obs_stats, obs_raw, env.env, k)
+            value = pol.value(ts.params, obs)
+            env, info = self.env.step(env, act.action)
+            next_value = pol.value(ts.params, pol.normalize(ts.obs_stats, info.obs))
             done = info.terminated | info.truncated
             ep_ret = ep_ret + info.reward
             ret_sum = ret_sum + jnp.sum(jnp.where(done, ep_ret, 0.0))
             ret_cnt = ret_cnt + jnp.sum(done)
             ep_ret = jnp.where(done, 0.0, ep_ret)
-            tr = Transition(obs, obs_raw, u, tree, choice, logp, value, next_value,
+            tr = Transition(obs, obs_raw, act.record, act.log_prob, value, next_value,
                             info.reward * self.cfg.ppo.reward_scaling, info.terminated, done)
             return (env, ep_ret, ret_sum, ret_cnt, nonfinite + info.nonfinite_count), tr
 
@@ -288,55 +233,17 @@ class PPO:
         }
         return ts.replace(env=env, episode_return=ep_ret, key=key), batch, metrics
 
-    def loss(self, params: dict[str, Any], mb: dict[str, jax.Array]) -> tuple[jax.Array, dict]:
-        p = self.cfg.ppo
-        mean, std = self.policy(params, mb["obs"])
-        lo, hi = self.task.action_low, self.task.action_high
-        extra = {}
-        if self.depth:
-            tree = mb["tree"]
-            proposal = networks.log_prob(tree.u, mean[:, None], std[:, None], lo, hi)  # (B, K)
-            if self.cfg.tree.mean_candidate:  # candidate 1 was not sampled: no density correction
-                proposal = proposal.at[:, 0].set(tree.log_prob[:, 0])
-            corrected = softtreemax.corrected_logits(self.tree_logits(params, tree), proposal,
-                                                     tree.log_prob)
-            logp = softtreemax.log_prob(corrected, mb["choice"])
-            cand_entropy = jnp.mean(softtreemax.entropy(corrected))
-            extra = {"candidate_entropy": cand_entropy, "beta": self.beta(params)}
-        else:
-            logp = networks.log_prob(mb["u"], mean, std, lo, hi)
-        log_ratio = logp - mb["log_prob"]
-        ratio = jnp.exp(log_ratio)
-        adv = mb["advantage"]
-        if p.normalize_advantages:
-            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-        pg_loss = -jnp.mean(jnp.minimum(ratio * adv,
-                                        jnp.clip(ratio, 1 - p.clip_eps, 1 + p.clip_eps) * adv))
-        v_loss = 0.5 * jnp.mean((self.value(params, mb["obs"]) - mb["target"]) ** 2)
-        entropy = jnp.mean(networks.gaussian_entropy(std))
-        total = pg_loss + p.vf_coef * v_loss - p.ent_coef * entropy
-        if self.depth:
-            total = total - self.cfg.tree.candidate_ent_coef * extra["candidate_entropy"]
-        return total, {
-            **extra,
-            "loss": total,
-            "pg_loss": pg_loss,
-            "v_loss": v_loss,
-            "entropy": entropy,
-            "approx_kl": jnp.mean((ratio - 1) - log_ratio),
-            "clip_frac": jnp.mean(jnp.abs(ratio - 1) > p.clip_eps),
-        }
+    def loss(self, params: dict[str, Any], mb: dict[str, Any]) -> tuple[jax.Array, dict]:
+        """`loss` of this PPO's policy and config."""
+        return loss(self.policy, params, mb, self.cfg.ppo)
 
     def update(self, ts: TrainState, batch: Transition) -> tuple[TrainState, dict]:
         """GAE, then epochs x shuffled minibatches of the PPO loss."""
         p = self.cfg.ppo
         adv, target = gae(batch.reward, batch.value, batch.next_value, batch.terminated,
                           batch.done, p.gamma, p.gae_lambda)
-        flat = {"obs": batch.obs, "log_prob": batch.log_prob, "advantage": adv, "target": target}
-        if self.depth:
-            flat["tree"], flat["choice"] = batch.tree, batch.choice
-        else:
-            flat["u"] = batch.u
+        flat = {"obs": batch.obs, "log_prob": batch.log_prob, "advantage": adv, "target": target,
+                "record": batch.record}
         flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), flat)
         grad_fn = jax.grad(self.loss, has_aux=True)
 
@@ -371,35 +278,17 @@ class PPO:
 
     def evaluate(self, ts: TrainState, key: jax.Array) -> dict[str, jax.Array]:
         """Returns of full episodes from fresh resets, ``{"mean": (N,), "sample": (N,)}`` with
-        N = eval.num_envs: the deterministic policy (squashed mean) and the stochastic one, run
-        side by side in one scan of ``episode_length`` steps."""
+        N = eval.num_envs: the policy's deterministic mode and its stochastic one, from the same
+        starts, side by side in one scan of ``episode_length`` steps."""
         n = self.cfg.eval.num_envs
         k_reset, k_act = jax.random.split(key)
         state = jax.vmap(self.task.reset)(jax.random.split(k_reset, n))
         state = jax.tree.map(lambda x: jnp.concatenate([x, x]), state)  # same starts, both modes
         deterministic = jnp.arange(2 * n) < n
 
-        def body(carry, k):
-            state, ret, alive = carry
-            obs = self._norm(ts.obs_stats, state.obs)
-            if self.depth:  # one tree per env; "mean" envs act with the weighted mean
-                k1, k2 = jax.random.split(k)
-                tree = self.expand_trees(ts.params, ts.obs_stats, state, k1)
-                logits = self.tree_logits(ts.params, tree.replace(
-                    leaf_obs=self._norm(ts.obs_stats, tree.leaf_obs)))
-                _, det = softtreemax.choose(logits, tree.candidates, k2, "mean")
-                _, sto = softtreemax.choose(logits, tree.candidates, k2, "sample")
-                action = jnp.where(deterministic[:, None], det, sto)
-            else:
-                mean, std = self.policy(ts.params, obs)
-                u = jnp.where(deterministic[:, None], mean,
-                              mean + std * jax.random.normal(k, mean.shape))
-                action = networks.squash(u, self.task.action_low, self.task.action_high)
-            state = jax.vmap(self.task.step)(state, action)
-            ret = ret + jnp.where(alive, state.reward, 0.0)
-            return (state, ret, alive & ~state.done), None
+        def act(state, k):
+            return self.policy.act_eval(ts.params, ts.obs_stats, state.obs, state, k, deterministic), {}
 
-        carry0 = (state, jnp.zeros(2 * n, jnp.float32), jnp.ones(2 * n, bool))
         keys = jax.random.split(k_act, self.task.episode_length)
-        (_, ret, _), _ = jax.lax.scan(body, carry0, keys)
+        ret, _, _ = episode_returns(act, jax.vmap(self.task.step), state, keys)
         return {"mean": ret[:n], "sample": ret[n:]}

@@ -1,4 +1,4 @@
-"""The SoftTreeMax distribution over a tree's root candidates (DESIGN.md §1).
+"""The SoftTreeMax distribution over a tree's root candidates (docs/algorithm.md).
 
 With leaf returns ``G = R + gamma^d W(s_d)`` (``alive`` leaves only bootstrap) and the valid leaves
 ``S_k`` below candidate ``k``:
@@ -25,7 +25,7 @@ VARIANTS = ("C", "E")
 # Logit of a candidate without valid leaves: finite, so that softmax gives it exactly 0 and every
 # gradient stays finite (an -inf would turn 0 * inf into NaN in the entropy and in where-gradients).
 NO_LEAF = -1e9
-EVAL_MODES = ("sample", "argmax", "mean")
+EVAL_MODES = ("sample", "mean", "argmax")
 
 
 def leaf_returns(partial_return: jax.Array, alive: jax.Array, leaf_score: jax.Array, gamma: float,

@@ -28,10 +28,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from stmax_mjx import checkpoint, config
+from stmax_mjx.policies import TRAIN_EVAL_MODES
 from stmax_mjx.ppo import PPO, TrainState
 
-EVAL_MODES = ("mean", "sample")
-_EVAL_SEED_OFFSET = 1_000_003
+# Evaluation keys are seeded apart from training's: train-time evaluation uses seed + this offset,
+# `stmax eval` and `stmax record` a stream folded from the same (`evaluate.episode_keys`).
+EVAL_SEED_OFFSET = 1_000_003
 
 
 class RunError(RuntimeError):
@@ -49,7 +51,7 @@ def seed_keys(cfg: config.Config) -> jax.Array:
 
 def eval_keys(cfg: config.Config, iteration: int) -> jax.Array:
     """Evaluation keys of ``iteration``, independent of the training randomness."""
-    base = jax.vmap(jax.random.key)(cfg.train.seed + _EVAL_SEED_OFFSET
+    base = jax.vmap(jax.random.key)(cfg.train.seed + EVAL_SEED_OFFSET
                                     + jnp.arange(cfg.train.num_seeds))
     return jax.vmap(jax.random.fold_in, in_axes=(0, None))(base, iteration)
 
@@ -110,7 +112,7 @@ class Trainer:
         ``keys``: one per seed, `eval_keys` of the run's config."""
         f = self._compiled.get("evaluate")
         out = f.result()(ts, keys) if f is not None else self._evaluate(ts, keys)
-        return {m: np.asarray(out[m]) for m in EVAL_MODES}
+        return {m: np.asarray(out[m]) for m in TRAIN_EVAL_MODES}
 
     @classmethod
     def for_config(cls, cfg: config.Config) -> Trainer:
@@ -142,7 +144,12 @@ class Trainer:
 
     def template(self) -> TrainState:
         """A state of the right structure (for restoring checkpoints), without computing it."""
-        return jax.eval_shape(self.init, seed_keys(self.cfg))
+        return template(self.cfg)
+
+
+def template(cfg: config.Config) -> TrainState:
+    """The structure of ``cfg``'s training state (all seeds), from shapes alone (nothing compiles)."""
+    return jax.eval_shape(jax.vmap(PPO(cfg).init), seed_keys(cfg))
 
 
 _TRAINERS: dict[config.Config, Trainer] = {}

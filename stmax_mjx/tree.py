@@ -1,4 +1,4 @@
-"""Sampled look-ahead trees through the task's physics (DESIGN.md §1).
+"""Sampled look-ahead trees through the task's physics (docs/algorithm.md).
 
 For a root state ``s`` the tree has ``K = branching[0]`` root candidates ``a_1..a_K`` drawn from the
 proposal, then levels ``2..d`` where every frontier node is copied ``branching[l-1]`` times and each copy
@@ -27,7 +27,16 @@ from flax import struct
 
 from tasks.base import State
 
+# Actions below the root: proposal samples, parent action + Gaussian noise, or uniform in the box.
 BEHAVIOURS = ("proposal", "gaussian", "uniform")
+
+
+class TreeShapeError(ValueError):
+    """A tree setting is impossible; ``key`` names the setting (``branching``, ``max_width``, ...)."""
+
+    def __init__(self, key: str, message: str):
+        super().__init__(f"{key}: {message}")
+        self.key, self.message = key, message
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,12 +58,18 @@ class TreeShape:
     mean_candidate: bool = False
 
     def __post_init__(self) -> None:
+        """Every check of the tree's settings (the config reports them under ``tree.<key>``)."""
         if not self.branching or any(b < 1 for b in self.branching):
-            raise ValueError(f"branching must be positive widths, got {self.branching}")
+            raise TreeShapeError("branching", f"must be positive widths, got {list(self.branching)}")
         if self.behaviour not in BEHAVIOURS:
-            raise ValueError(f"behaviour must be one of {BEHAVIOURS}, got {self.behaviour!r}")
+            raise TreeShapeError("behaviour", f"must be one of {BEHAVIOURS}, got {self.behaviour!r}")
+        if self.max_width < 0:
+            raise TreeShapeError("max_width", f"must be >= 0, got {self.max_width}")
         if self.max_width and self.max_width < self.branching[0]:
-            raise ValueError(f"max_width {self.max_width} is below the root width {self.branching[0]}")
+            raise TreeShapeError("max_width", f"{self.max_width} is below the root width "
+                                 f"{self.branching[0]} (the root candidates are never pruned)")
+        if not self.gaussian_sigma > 0:
+            raise TreeShapeError("gaussian_sigma", f"must be > 0, got {self.gaussian_sigma}")
 
     @property
     def depth(self) -> int:

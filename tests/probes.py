@@ -18,6 +18,7 @@ class _Probe:
     action_low = np.array([-1.0], np.float32)
     action_high = np.array([1.0], np.float32)
     name = "probe"
+    n_substeps = 1
 
     def _state(self, obs, reward, step, terminated, truncated):
         return State(data=jnp.zeros(()), obs=obs, reward=jnp.asarray(reward, jnp.float32),

@@ -90,8 +90,8 @@ def test_log_prob_of_act_is_the_density_of_its_samples():
     ppo = PPO(_cfg(), task=task)
     params = _shifted_params(ppo, jax.random.key(0))
     obs = jnp.zeros((200_000, task.obs_size))
-    action, u, logp = jax.jit(ppo.act)(params, obs, jax.random.key(1))
-    mean, std = ppo.policy(params, obs[:1])
+    action, u, logp = jax.jit(ppo.policy.sample_proposal)(params, obs, jax.random.key(1))
+    mean, std = ppo.policy.proposal(params, obs[:1])
     np.testing.assert_allclose(mean[0], [0.7, -0.4], rtol=1e-5)
     np.testing.assert_allclose(std[0], [0.6, 0.9], rtol=1e-5)
     action, logp = np.asarray(action), np.asarray(logp)
@@ -106,7 +106,7 @@ def test_tree_candidates_carry_the_proposal_density():
     ppo = PPO(_cfg(depth=1, branching=[64]), task=task)
     ts = jax.jit(ppo.init)(jax.random.key(0))
     params = _shifted_params(ppo, jax.random.key(0))
-    tree = jax.jit(ppo.expand_trees)(params, ts.obs_stats, _first_states(ts, 3000), jax.random.key(2))
+    tree = jax.jit(ppo.policy.expand)(params, ts.obs_stats, _first_states(ts, 3000), jax.random.key(2))
     cand = np.asarray(tree.candidates).reshape(-1, 2)
     logp = np.asarray(tree.log_prob).reshape(-1)
     est, se, area = _cell_integrals(cand, logp, task.action_low, task.action_high)
@@ -138,7 +138,7 @@ def _learning_curve(depth: int):
         if it in EVAL_AT:
             tree = {m: float(r.mean()) for m, r in jax.device_get(evaluate(ts, jax.random.key(it))).items()}
             obs = ts.obs_stats.normalize(jax.random.normal(jax.random.key(100 + it), (512, task.obs_size)))
-            action, _, _ = ppo.act(ts.params, obs, jax.random.key(200 + it))
+            action, _, _ = ppo.policy.sample_proposal(ts.params, obs, jax.random.key(200 + it))
             curve[it] = (tree, float(np.mean(1.0 - (np.asarray(action[:, 0]) - task.best) ** 2)))
         if it < EVAL_AT[-1]:
             ts, _ = step(ts)
@@ -190,10 +190,10 @@ def test_pruning_inside_ppo_keeps_the_leaves_of_highest_leaf_score():
     params = {**ts.params, "critic": {"params": {"MLP_0": {**dense, last: scaled}}}}
     states = jax.tree.map(lambda x: x[:4], ts.env.env)
     key = jax.random.key(3)
-    small = jax.device_get(jax.jit(pruned.expand_trees)(params, ts.obs_stats, states, key))
-    big = jax.device_get(jax.jit(full.expand_trees)(params, ts.obs_stats, states, key))
+    small = jax.device_get(jax.jit(pruned.policy.expand)(params, ts.obs_stats, states, key))
+    big = jax.device_get(jax.jit(full.policy.expand)(params, ts.obs_stats, states, key))
     assert small.leaf_obs.shape == (4, 6, 2) and big.leaf_obs.shape == (4, 12, 2)
-    w = np.asarray(full.value(params, ts.obs_stats.normalize(big.leaf_obs)))
+    w = np.asarray(full.policy.value(params, ts.obs_stats.normalize(big.leaf_obs)))
     for e in range(4):
         order = np.argsort(-w[e])
         assert w[e, order[5]] - w[e, order[6]] > 30, "a clear gap between kept and dropped leaves"

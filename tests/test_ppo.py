@@ -86,7 +86,7 @@ def test_value_converges_to_constant_reward_return():
     ppo = PPO(_probe_config(gamma=gamma, learning_rate=3e-3, ent_coef=0.0), task=ConstantReward())
     ts, _ = _train(ppo, 150)
     obs = jax.random.normal(jax.random.key(5), (256, 2))
-    values = ppo.value(ts.params, ts.obs_stats.normalize(obs))
+    values = ppo.policy.value(ts.params, ts.obs_stats.normalize(obs))
     np.testing.assert_allclose(float(values.mean()), 1.0 / (1 - gamma), rtol=0.05)
     assert float(values.std()) < 0.5
 
@@ -96,6 +96,6 @@ def test_policy_mean_converges_to_best_bandit_action():
     ppo = PPO(_probe_config(gamma=0.0, learning_rate=3e-3, ent_coef=0.0), task=task)
     ts, _ = _train(ppo, 150)
     obs = ts.obs_stats.normalize(jax.random.normal(jax.random.key(6), (64, 2)))
-    mean, _ = ppo.policy(ts.params, obs)
+    mean, _ = ppo.policy.proposal(ts.params, obs)
     action = networks.squash(mean, task.action_low, task.action_high)
     np.testing.assert_allclose(np.asarray(action), task.best, atol=0.05)

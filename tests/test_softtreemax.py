@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 from stmax_mjx import config, networks, softtreemax
+from stmax_mjx.policies import GaussianPolicy
 from stmax_mjx.ppo import PPO, gae
 from stmax_mjx.tree import TreeShape, expand
 from tasks.base import State
@@ -238,21 +239,16 @@ def _collected(leaf: str):
     adv, target = gae(batch.reward, batch.value, batch.next_value, batch.terminated, batch.done,
                       p.gamma, p.gae_lambda)
     mb = {"obs": batch.obs, "log_prob": batch.log_prob, "advantage": adv, "target": target,
-          "tree": batch.tree, "choice": batch.choice}
+          "record": batch.record}
     mb = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), mb)
     return ppo, ts, mb
 
 
 def _log_prob_fn(ppo: PPO):
-    """Mean over the batch of PPO's log pi(k*|s) (the tree branch of `PPO.loss`)."""
-    lo, hi = ppo.task.action_low, ppo.task.action_high
+    """PPO's log pi(k*|s) of each stored decision (what the loss ratios), under ``params``."""
 
     def f(params, mb):
-        mean, std = ppo.policy(params, mb["obs"])
-        tree = mb["tree"]
-        proposal = networks.log_prob(tree.u, mean[:, None], std[:, None], lo, hi)
-        cor = softtreemax.corrected_logits(ppo.tree_logits(params, tree), proposal, tree.log_prob)
-        return softtreemax.log_prob(cor, mb["choice"])
+        return ppo.policy.terms(params, mb["obs"], mb["record"]).log_prob
 
     return f
 
@@ -260,7 +256,8 @@ def _log_prob_fn(ppo: PPO):
 def test_correction_term_is_zero_at_the_acting_parameters():
     ppo, ts, mb = _collected("learned")
     B, K = ppo.cfg.batch_size, 3
-    assert mb["tree"].candidates.shape == (B, K, 1) and mb["tree"].leaf_obs.shape == (B, 6, 3)
+    tree = mb["record"]["tree"]
+    assert tree.candidates.shape == (B, K, 1) and tree.leaf_obs.shape == (B, 6, 3)
     logp = jax.jit(_log_prob_fn(ppo))(ts.params, mb)
     # Equal to float32 rounding: acting evaluates the proposal on K broadcast copies of each
     # observation and the leaf score on (E, L, D) leaves, the loss on (B, D) and (B, L, D), and XLA
@@ -308,20 +305,21 @@ def test_log_prob_gradient_matches_finite_differences(leaf):
         # grad log pi(k*|s) = grad log pi_phi(a_k*|s) - sum_k p_k grad log pi_phi(a_k|s), with p the
         # distribution over candidates (at the acting parameters softmax(l), to float32 rounding).
         lo, hi = ppo.task.action_low, ppo.task.action_high
-        mean, std = ppo.policy(params, batch["obs"])
+        mean, std = ppo.policy.proposal(params, batch["obs"])
         cor = softtreemax.corrected_logits(
-            ppo.tree_logits(params, batch["tree"]),
-            networks.log_prob(batch["tree"].u, mean[:, None], std[:, None], lo, hi),
-            batch["tree"].log_prob)
+            ppo.policy.logits(params, batch["record"]["tree"]),
+            networks.log_prob(batch["record"]["tree"].u, mean[:, None], std[:, None], lo, hi),
+            batch["record"]["tree"].log_prob)
         p_old = jax.nn.softmax(cor)
-        np.testing.assert_allclose(p_old, jax.nn.softmax(ppo.tree_logits(params, batch["tree"])),
+        np.testing.assert_allclose(p_old, jax.nn.softmax(ppo.policy.logits(params,
+                                                                           batch["record"]["tree"])),
                                    rtol=1e-5, atol=1e-7)
 
         def surrogate(actor):
             pr = {**params, "actor": actor}
-            mean, std = ppo.policy(pr, batch["obs"])
-            lp = networks.log_prob(batch["tree"].u, mean[:, None], std[:, None], lo, hi)
-            chosen = jnp.take_along_axis(lp, batch["choice"][:, None], -1)[:, 0]
+            mean, std = ppo.policy.proposal(pr, batch["obs"])
+            lp = networks.log_prob(batch["record"]["tree"].u, mean[:, None], std[:, None], lo, hi)
+            chosen = jnp.take_along_axis(lp, batch["record"]["choice"][:, None], -1)[:, 0]
             return jnp.mean(chosen - jnp.sum(jax.lax.stop_gradient(p_old) * lp, -1))
 
         want = jax.grad(surrogate)(params["actor"])
@@ -344,7 +342,7 @@ def test_depth_zero_is_plain_ppo_bit_for_bit():
     results = []
     for cfg in (default, other):
         ppo = PPO(cfg)
-        assert ppo.shape is None and ppo.leaf_net is None
+        assert isinstance(ppo.policy, GaussianPolicy)
         ts = jax.jit(ppo.init)(jax.random.key(3))
         step = jax.jit(ppo.iteration)
         history = []
@@ -365,8 +363,8 @@ def test_depth_zero_is_plain_ppo_bit_for_bit():
 def test_tree_config_reaches_the_tree_shape():
     cfg = _cfg(depth=3, branching=[6, 2], max_width=10, behaviour="gaussian", gaussian_sigma=0.2)
     ppo = PPO(cfg)
-    assert ppo.shape == TreeShape((6, 2, 2), "gaussian", 10, 0.2, False)
-    assert PPO(_cfg(depth=1, branching=[4], mean_candidate=True)).shape.mean_candidate
+    assert ppo.policy.shape == TreeShape((6, 2, 2), "gaussian", 10, 0.2, False)
+    assert PPO(_cfg(depth=1, branching=[4], mean_candidate=True)).policy.shape.mean_candidate
     assert dataclasses.replace(cfg.tree, depth=0).shape_branching() == ()
 
 
@@ -383,7 +381,8 @@ def _ppo_with(leaf: str, **tree) -> PPO:
 
 def _np_tree_logits(ppo: PPO, params, tree, variant: str) -> np.ndarray:
     """(B, K) float64 logits of the stored trees, by `_np_logits`, with W from the leaf network."""
-    net, p = (ppo.leaf_net, params["leaf"]) if ppo.leaf_net is not None else (ppo.critic, params["critic"])
+    pol = ppo.policy
+    net, p = (pol.leaf_net, params["leaf"]) if pol.leaf_net is not None else (pol.critic, params["critic"])
     w = np.asarray(net.apply(p, tree.leaf_obs), np.float64)
     gamma, depth = ppo.cfg.ppo.gamma, ppo.cfg.tree.depth
     G = np.asarray(tree.partial_return, np.float64) + np.where(np.asarray(tree.alive), gamma**depth * w, 0)
@@ -413,7 +412,7 @@ def test_acting_log_prob_and_loss_entropy_follow_the_variant_and_leaf(leaf):
     option names (learned head or critic); the loss's candidate entropy at the acting parameters is
     the C- or E-logits' entropy as configured."""
     _, ts, mb = _collected(leaf)
-    tree, choice = mb["tree"], np.asarray(mb["choice"])
+    tree, choice = mb["record"]["tree"], np.asarray(mb["record"]["choice"])
     ref = {v: _np_tree_logits(_ppo_with(leaf), ts.params, tree, v) for v in softtreemax.VARIANTS}
     assert abs(_np_entropy(ref["C"]) - _np_entropy(ref["E"])) > 1e-3, "the variants must differ here"
     acting = _np_log_softmax(ref["C"])[np.arange(len(choice)), choice]
@@ -467,7 +466,7 @@ def test_mean_candidate_has_no_density_correction_in_the_loss():
     log pi_old(a_k)) over the stored candidates, except candidate 1 with ``mean_candidate`` (not a
     sample: no correction)."""
     _, ts, mb = _collected("value")
-    tree = mb["tree"]
+    tree = mb["record"]["tree"]
     leaves, treedef = jax.tree.flatten(ts.params["actor"])
     keys = jax.random.split(jax.random.key(5), len(leaves))
     actor = jax.tree.unflatten(treedef, [x + 0.3 * jax.random.normal(k, x.shape)
@@ -476,7 +475,7 @@ def test_mean_candidate_has_no_density_correction_in_the_loss():
     ppo = _ppo_with("value")
     lo, hi = ppo.task.action_low, ppo.task.action_high
     # the proposal's density at the stored pre-squash candidates, computed here from its definition
-    mean, std = (np.asarray(x, np.float64)[:, None] for x in ppo.actor.apply(actor, mb["obs"]))
+    mean, std = (np.asarray(x, np.float64)[:, None] for x in ppo.policy.actor.apply(actor, mb["obs"]))
     u = np.asarray(tree.u, np.float64)
     half = 0.5 * (hi - lo)
     log_new = np.sum(-0.5 * ((u - mean) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi)

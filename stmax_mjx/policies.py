@@ -1,0 +1,288 @@
+"""The policies that PPO trains, behind one interface.
+
+`GaussianPolicy` (``tree.depth = 0``) acts with the tanh-squashed Gaussian proposal; `TreePolicy`
+(``tree.depth > 0``) expands a sampled tree below each state through the task's physics and chooses
+among its root candidates with the SoftTreeMax distribution (docs/algorithm.md). `make` builds the
+one a config names.
+
+A policy owns its networks and their parameters, ``{"actor": proposal, "critic": value}`` plus, for
+the tree, ``"log_beta"`` and (``tree.leaf: learned``) ``"leaf"``. Its methods are pure functions of
+their arguments (jit and vmap them):
+
+    init(key_actor, key_critic) -> params
+    act(params, stats, obs, state, key, mode) -> Act      one action per env of a batch (E,)
+    act_eval(params, stats, obs, state, key, deterministic) -> actions (E, A)
+    terms(params, obs, record) -> Terms                    what the PPO loss needs of stored steps
+    value(params, obs) -> values
+
+``act`` takes raw observations (E, D) and normalises them with the run's ``stats``; ``state`` is the
+task `State` batch they came from (the tree expands from it; ``needs_state`` says whether a policy
+reads it, the Gaussian policy does not). ``Act.record`` is the pytree that `terms` reads back in the
+loss (``{"u"}``: the pre-squash action; ``{"tree", "choice"}``: the tree context and the chosen
+candidate); ``Act.extras`` are per-step statistics that evaluation averages and the recorder stores.
+`terms` and `value` take normalised observations.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from stmax_mjx import networks, softtreemax
+from stmax_mjx.config import Config
+from stmax_mjx.normalize import RunningStats
+from stmax_mjx.tree import Tree, TreeShape, expand, flat_batched
+
+# Evaluation modes. ``sample`` draws from the policy; ``mean`` executes the Gaussian's squashed mean
+# (depth 0) or the softmax-weighted mean of the tree's candidates; ``argmax`` the most probable
+# candidate. Training evaluates `TRAIN_EVAL_MODES` (the deterministic mode first).
+MODES = softtreemax.EVAL_MODES
+TRAIN_EVAL_MODES = ("mean", "sample")
+
+
+@struct.dataclass
+class Act:
+    """One decision for a batch of envs (E,).
+
+    Attributes:
+      action: (E, A) executed actions, inside the task's action box.
+      record: what `BasePolicy.terms` needs to score this decision again (leaves (E, ...)).
+      log_prob: (E,) log-probability of the decision under the acting parameters.
+      extras: per-step statistics, ``{name: (E, ...)}`` (empty for the Gaussian policy).
+    """
+
+    action: jax.Array
+    record: Any
+    log_prob: jax.Array
+    extras: dict[str, jax.Array]
+
+
+@struct.dataclass
+class Terms:
+    """The loss's view of a minibatch of stored decisions under new parameters.
+
+    Attributes:
+      log_prob: (B,) log-probability of each stored decision.
+      entropy: () mean entropy of the Gaussian proposal (weighted by ``ppo.ent_coef``).
+      bonus: () the policy's own weighted bonus, subtracted from the loss (0 for the Gaussian).
+      metrics: the policy's own metrics (logged with the loss's).
+    """
+
+    log_prob: jax.Array
+    entropy: jax.Array
+    bonus: jax.Array
+    metrics: dict[str, jax.Array]
+
+
+class BasePolicy:
+    """What every policy shares: the Gaussian proposal (actor), the critic, the observation
+    normaliser. Subclasses define `act`, `act_eval`, `terms` and `modes`."""
+
+    modes: tuple[str, ...] = ()
+    deterministic_mode = "mean"
+    needs_state = False
+
+    def __init__(self, cfg: Config, task: Any):
+        self.cfg, self.task = cfg, task
+        net = cfg.network
+        self.actor = networks.Actor(net.policy_hidden, task.action_size, net.activation,
+                                    net.init_log_std, net.min_std, net.state_dependent_std)
+        self.critic = networks.Critic(net.value_hidden, net.activation)
+        self.action_low, self.action_high = task.action_low, task.action_high
+
+    def normalize(self, stats: RunningStats, obs: jax.Array) -> jax.Array:
+        return stats.normalize(obs) if self.cfg.ppo.normalize_obs else obs
+
+    def init(self, key_actor: jax.Array, key_critic: jax.Array) -> dict[str, Any]:
+        dummy = jnp.zeros((self.task.obs_size,), jnp.float32)
+        return {"actor": self.actor.init(key_actor, dummy), "critic": self.critic.init(key_critic, dummy)}
+
+    def proposal(self, params: dict[str, Any], obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(mean, std) of the pre-squash Gaussian at normalised ``obs``."""
+        return self.actor.apply(params["actor"], obs)
+
+    def sample_proposal(self, params: dict[str, Any], obs: jax.Array, key: jax.Array,
+                        mean: bool = False) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """(action, u, log_prob) at normalised ``obs`` (..., D): a sample of the proposal, or its
+        mean with ``mean``, squashed into the action box; log_prob is the executed action's."""
+        mu, std = self.proposal(params, obs)
+        u = mu if mean else mu + std * jax.random.normal(key, mu.shape)
+        lo, hi = self.action_low, self.action_high
+        return networks.squash(u, lo, hi), u, networks.log_prob(u, mu, std, lo, hi)
+
+    def value(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
+        return self.critic.apply(params["critic"], obs)
+
+    @property
+    def task_steps_per_decision(self) -> int:
+        """Task steps one decision costs: the tree's edges (if any) plus the executed step."""
+        return 1
+
+    def describe(self) -> dict[str, Any]:
+        """The policy's settings, for evaluation and recording summaries."""
+        return {"policy": type(self).__name__, "depth": self.cfg.tree.depth}
+
+    def check_mode(self, mode: str) -> None:
+        if mode not in self.modes:
+            raise ValueError(f"mode must be one of {self.modes}, got {mode!r}")
+
+
+class GaussianPolicy(BasePolicy):
+    """Plain Gaussian PPO: the proposal is the policy (``tree.depth = 0``)."""
+
+    modes = ("sample", "mean")
+
+    def act(self, params, stats, obs, state, key, mode="sample") -> Act:
+        del state
+        self.check_mode(mode)
+        action, u, logp = self.sample_proposal(params, self.normalize(stats, obs), key, mode == "mean")
+        return Act(action=action, record={"u": u}, log_prob=logp, extras={})
+
+    def act_eval(self, params, stats, obs, state, key, deterministic) -> jax.Array:
+        del state
+        mean, std = self.proposal(params, self.normalize(stats, obs))
+        u = jnp.where(deterministic[:, None], mean, mean + std * jax.random.normal(key, mean.shape))
+        return networks.squash(u, self.action_low, self.action_high)
+
+    def terms(self, params, obs, record) -> Terms:
+        mean, std = self.proposal(params, obs)
+        logp = networks.log_prob(record["u"], mean, std, self.action_low, self.action_high)
+        return Terms(log_prob=logp, entropy=jnp.mean(networks.gaussian_entropy(std)),
+                     bonus=jnp.zeros((), logp.dtype), metrics={})
+
+
+class TreePolicy(BasePolicy):
+    """SoftTreeMax: K proposal candidates, a sampled subtree below each, a choice among them.
+
+    The loss's log-probability of the stored choice k* is
+
+        log softmax_k(l_k + log pi_phi(a_k|s) - log pi_phi_old(a_k|s))[k*]
+
+    with l the SoftTreeMax logits of the stored tree under the current leaf score and beta; its
+    correction term is zero at the acting parameters (docs/algorithm.md)."""
+
+    modes = MODES
+    needs_state = True
+
+    def __init__(self, cfg: Config, task: Any):
+        super().__init__(cfg, task)
+        t = cfg.tree
+        self.shape = TreeShape(t.shape_branching(), t.behaviour, t.max_width, t.gaussian_sigma,
+                               t.mean_candidate)
+        self.leaf_net = (networks.Critic(t.leaf_hidden, cfg.network.activation)
+                         if t.leaf == "learned" else None)
+        # One level's step over its nodes: under the vmap over envs (and seeds), one physics call
+        # on the flattened (envs x nodes) batch (`tree.flat_batched`).
+        self.node_step = flat_batched(jax.vmap(task.step))
+
+    def init(self, key_actor: jax.Array, key_critic: jax.Array) -> dict[str, Any]:
+        params = super().init(key_actor, key_critic)
+        params["log_beta"] = jnp.log(jnp.asarray(self.cfg.tree.beta_init, jnp.float32))
+        if self.leaf_net is not None:
+            dummy = jnp.zeros((self.task.obs_size,), jnp.float32)
+            params["leaf"] = self.leaf_net.init(jax.random.fold_in(key_critic, 1), dummy)
+        return params
+
+    def leaf_score(self, params: dict[str, Any], obs: jax.Array) -> jax.Array:
+        """``W`` at normalised observations: the learned head, or the critic (``value``: without
+        policy gradient, ``value_pg``: with it)."""
+        if self.leaf_net is not None:
+            return self.leaf_net.apply(params["leaf"], obs)
+        v = self.value(params, obs)
+        return jax.lax.stop_gradient(v) if self.cfg.tree.leaf == "value" else v
+
+    def beta(self, params: dict[str, Any]) -> jax.Array:
+        log_beta = params["log_beta"]
+        return jnp.exp(log_beta if self.cfg.tree.learn_beta else jax.lax.stop_gradient(log_beta))
+
+    def expand(self, params: dict[str, Any], stats: RunningStats, states: Any, key: jax.Array) -> Tree:
+        """Trees at a batch of root states (E,), each level one call of `node_step`; leaves
+        (E, ...), raw leaf observations."""
+        step = self.node_step
+
+        def propose(obs, k, mean=False):
+            action, u, logp = self.sample_proposal(params, self.normalize(stats, obs), k, mean)
+            return u, action, logp
+
+        def score(obs):
+            return self.leaf_score(params, self.normalize(stats, obs))
+
+        def one(state, k):
+            return expand(self.shape, step, state, k, propose, score, self.cfg.ppo.gamma,
+                          self.action_low, self.action_high, self.cfg.ppo.reward_scaling)
+
+        return jax.vmap(one)(states, jax.random.split(key, states.obs.shape[0]))
+
+    def logits(self, params: dict[str, Any], tree: Tree) -> jax.Array:
+        """SoftTreeMax logits (..., K) of trees whose ``leaf_obs`` are normalised."""
+        d = self.shape.depth
+        w = self.leaf_score(params, tree.leaf_obs)
+        g = softtreemax.leaf_returns(tree.partial_return, tree.alive, w, self.cfg.ppo.gamma, d)
+        return softtreemax.logits(g, tree.leaf_candidate, tree.valid, self.shape.num_candidates,
+                                  self.beta(params), self.cfg.ppo.gamma, d, self.cfg.tree.variant)
+
+    def _tree_and_logits(self, params, stats, state, key):
+        if state is None:
+            raise ValueError("a SoftTreeMax policy needs the task state to expand its tree")
+        tree = self.expand(params, stats, state, key)
+        tree = tree.replace(leaf_obs=self.normalize(stats, tree.leaf_obs))
+        return tree, self.logits(params, tree)
+
+    def act(self, params, stats, obs, state, key, mode="sample") -> Act:
+        del obs  # the tree reads each root's observation from its state
+        self.check_mode(mode)
+        k_tree, k_choice = jax.random.split(key)
+        tree, logits = self._tree_and_logits(params, stats, state, k_tree)
+        choice, action = softtreemax.choose(logits, tree.candidates, k_choice, mode)
+        batch = logits.shape[:-1]
+        steps = self.task_steps_per_decision
+        extras = {"candidate_actions": tree.candidates, "candidate_weights": jax.nn.softmax(logits),
+                  "chosen_candidate": choice, "entropy": softtreemax.entropy(logits),
+                  "tree_edges": jnp.full(batch, steps, jnp.float32),
+                  "physics_steps": jnp.full(batch, steps * self.task.n_substeps, jnp.float32)}
+        return Act(action=action, record={"tree": tree, "choice": choice},
+                   log_prob=softtreemax.log_prob(logits, choice), extras=extras)
+
+    def act_eval(self, params, stats, obs, state, key, deterministic) -> jax.Array:
+        """One tree per env; envs with ``deterministic`` act with the weighted mean."""
+        del obs
+        k_tree, k_choice = jax.random.split(key)
+        tree, logits = self._tree_and_logits(params, stats, state, k_tree)
+        _, det = softtreemax.choose(logits, tree.candidates, k_choice, "mean")
+        _, sto = softtreemax.choose(logits, tree.candidates, k_choice, "sample")
+        return jnp.where(deterministic[:, None], det, sto)
+
+    def terms(self, params, obs, record) -> Terms:
+        tree = record["tree"]
+        mean, std = self.proposal(params, obs)
+        proposal = networks.log_prob(tree.u, mean[:, None], std[:, None], self.action_low,
+                                     self.action_high)  # (B, K)
+        if self.cfg.tree.mean_candidate:  # candidate 1 was not sampled: no density correction
+            proposal = proposal.at[:, 0].set(tree.log_prob[:, 0])
+        corrected = softtreemax.corrected_logits(self.logits(params, tree), proposal, tree.log_prob)
+        cand_entropy = jnp.mean(softtreemax.entropy(corrected))
+        return Terms(log_prob=softtreemax.log_prob(corrected, record["choice"]),
+                     entropy=jnp.mean(networks.gaussian_entropy(std)),
+                     bonus=self.cfg.tree.candidate_ent_coef * cand_entropy,
+                     metrics={"candidate_entropy": cand_entropy, "beta": self.beta(params)})
+
+    @property
+    def task_steps_per_decision(self) -> int:
+        return self.shape.edges + 1
+
+    def describe(self) -> dict[str, Any]:
+        t = self.cfg.tree
+        return {**super().describe(),
+                "tree": {"branching": list(self.shape.branching), "variant": t.variant,
+                         "behaviour": t.behaviour, "leaf": t.leaf, "max_width": t.max_width,
+                         "edges": self.shape.edges, "leaves": self.shape.num_leaves,
+                         "physics_steps_per_decision": self.task_steps_per_decision
+                         * self.task.n_substeps}}
+
+
+def make(cfg: Config, task: Any) -> BasePolicy:
+    """The policy ``cfg`` describes: `TreePolicy` for ``tree.depth > 0``, else `GaussianPolicy`."""
+    return TreePolicy(cfg, task) if cfg.tree.depth > 0 else GaussianPolicy(cfg, task)
