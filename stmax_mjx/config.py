@@ -18,7 +18,7 @@ from typing import Any, Literal
 
 import yaml
 
-from stmax_mjx.softtreemax import VARIANTS
+from stmax_mjx.softtreemax import ESTIMATORS, VARIANTS
 from stmax_mjx.tree import BEHAVIOURS, TreeShape, TreeShapeError
 
 # Leaf scores W: a learned head, the critic without policy gradient, or the critic with it.
@@ -128,6 +128,10 @@ class TreeConfig:
     """C-SoftTreeMax (logit = scaled mean leaf return) or E- (log mean exp)."""
     behaviour: Literal[BEHAVIOURS] = "proposal"
     """Actions below the root: samples of the proposal, parent action + Gaussian noise, or uniform."""
+    estimator: Literal[tuple(ESTIMATORS)] = "snis"
+    """Log-probability PPO ratios: ``snis`` (softmax of the logits corrected by the proposal's
+    density ratio; consistent as K grows) or ``exact`` (the K candidates and the choice as one
+    action: unbiased at every K; its candidate and choice ratios are clipped apart)."""
     leaf: Literal[LEAVES] = "value"
     """Leaf score W: its own learned head, the critic (no policy gradient), or the critic with it."""
     max_width: int = 0
@@ -424,6 +428,10 @@ def validate(cfg: Config) -> None:
                               f"got {cfg.ppo.gamma}")
         if not t.beta_init > 0:
             raise ConfigError(f"tree.beta_init: must be > 0, got {t.beta_init}")
+        if t.estimator == "exact" and t.mean_candidate:
+            raise ConfigError("tree.estimator: exact needs every root candidate sampled, but "
+                              "tree.mean_candidate makes candidate 1 the proposal mean, which has no "
+                              "density; use tree.estimator=snis or tree.mean_candidate=false")
         if t.candidate_ent_coef < 0:
             raise ConfigError(f"tree.candidate_ent_coef: must be >= 0, got {t.candidate_ent_coef}")
         check_tree_memory(cfg)

@@ -50,14 +50,18 @@ class Act:
     Attributes:
       action: (E, A) executed actions, inside the task's action box.
       record: what `BasePolicy.terms` needs to score this decision again (leaves (E, ...)).
-      log_prob: (E,) log-probability of the decision under the acting parameters.
+      log_prob: (E,) log-probability of the decision under the acting parameters, or (E, P): P
+        parts whose PPO ratios are clipped apart (`softtreemax.ESTIMATORS`).
       extras: per-step statistics, ``{name: (E, ...)}`` (empty for the Gaussian policy).
+      next_state: the task states (E,) that executing ``action`` reaches, where the policy has
+        already stepped it (the tree's chosen child), else None (the env steps it).
     """
 
     action: jax.Array
     record: Any
     log_prob: jax.Array
     extras: dict[str, jax.Array]
+    next_state: Any = None
 
 
 @struct.dataclass
@@ -65,7 +69,7 @@ class Terms:
     """The loss's view of a minibatch of stored decisions under new parameters.
 
     Attributes:
-      log_prob: (B,) log-probability of each stored decision.
+      log_prob: (B,) or (B, P) log-probability of each stored decision (as `Act.log_prob`).
       entropy: () mean entropy of the Gaussian proposal (weighted by ``ppo.ent_coef``).
       bonus: () the policy's own weighted bonus, subtracted from the loss (0 for the Gaussian).
       metrics: the policy's own metrics (logged with the loss's).
@@ -166,6 +170,9 @@ class TreePolicy(BasePolicy):
 
     modes = MODES
     needs_state = True
+    # In modes that execute one of the candidates (sample, argmax), `act` returns the state that
+    # candidate reached in the tree's first level as `Act.next_state`: the env does not step again.
+    execute_from_tree = True
 
     def __init__(self, cfg: Config, task: Any):
         super().__init__(cfg, task)
@@ -177,6 +184,7 @@ class TreePolicy(BasePolicy):
         # One level's step over its nodes: under the vmap over envs (and seeds), one physics call
         # on the flattened (envs x nodes) batch (`tree.flat_batched`).
         self.node_step = flat_batched(jax.vmap(task.step))
+        self.estimator = softtreemax.ESTIMATORS[t.estimator]
 
     def init(self, key_actor: jax.Array, key_critic: jax.Array) -> dict[str, Any]:
         params = super().init(key_actor, key_critic)
@@ -198,9 +206,11 @@ class TreePolicy(BasePolicy):
         log_beta = params["log_beta"]
         return jnp.exp(log_beta if self.cfg.tree.learn_beta else jax.lax.stop_gradient(log_beta))
 
-    def expand(self, params: dict[str, Any], stats: RunningStats, states: Any, key: jax.Array) -> Tree:
+    def expand(self, params: dict[str, Any], stats: RunningStats, states: Any, key: jax.Array,
+               return_children: bool = False) -> Tree | tuple[Tree, Any]:
         """Trees at a batch of root states (E,), each level one call of `node_step`; leaves
-        (E, ...), raw leaf observations."""
+        (E, ...), raw leaf observations. ``return_children``: also the (E, K) states of the first
+        level (`tree.expand`)."""
         step = self.node_step
 
         def propose(obs, k, mean=False):
@@ -212,7 +222,8 @@ class TreePolicy(BasePolicy):
 
         def one(state, k):
             return expand(self.shape, step, state, k, propose, score, self.cfg.ppo.gamma,
-                          self.action_low, self.action_high, self.cfg.ppo.reward_scaling)
+                          self.action_low, self.action_high, self.cfg.ppo.reward_scaling,
+                          return_children)
 
         return jax.vmap(one)(states, jax.random.split(key, states.obs.shape[0]))
 
@@ -224,33 +235,38 @@ class TreePolicy(BasePolicy):
         return softtreemax.logits(g, tree.leaf_candidate, tree.valid, self.shape.num_candidates,
                                   self.beta(params), self.cfg.ppo.gamma, d, self.cfg.tree.variant)
 
-    def _tree_and_logits(self, params, stats, state, key):
+    def _tree_and_logits(self, params, stats, state, key, children=False):
         if state is None:
             raise ValueError("a SoftTreeMax policy needs the task state to expand its tree")
-        tree = self.expand(params, stats, state, key)
+        out = self.expand(params, stats, state, key, children)
+        tree, kids = out if children else (out, None)
         tree = tree.replace(leaf_obs=self.normalize(stats, tree.leaf_obs))
-        return tree, self.logits(params, tree)
+        return tree, self.logits(params, tree), kids
 
     def act(self, params, stats, obs, state, key, mode="sample") -> Act:
         del obs  # the tree reads each root's observation from its state
         self.check_mode(mode)
         k_tree, k_choice = jax.random.split(key)
-        tree, logits = self._tree_and_logits(params, stats, state, k_tree)
+        reuse = self.execute_from_tree and mode != "mean"
+        tree, logits, children = self._tree_and_logits(params, stats, state, k_tree, reuse)
         choice, action = softtreemax.choose(logits, tree.candidates, k_choice, mode)
+        nxt = (jax.vmap(lambda kids, k: jax.tree.map(lambda x: x[k], kids))(children, choice)
+               if reuse else None)
         batch = logits.shape[:-1]
         steps = self.task_steps_per_decision
         extras = {"candidate_actions": tree.candidates, "candidate_weights": jax.nn.softmax(logits),
                   "chosen_candidate": choice, "entropy": softtreemax.entropy(logits),
                   "tree_edges": jnp.full(batch, steps, jnp.float32),
                   "physics_steps": jnp.full(batch, steps * self.task.n_substeps, jnp.float32)}
-        return Act(action=action, record={"tree": tree, "choice": choice},
-                   log_prob=softtreemax.log_prob(logits, choice), extras=extras)
+        logp, _ = self.estimator(logits, tree.log_prob, tree.log_prob, choice)
+        return Act(action=action, record={"tree": tree, "choice": choice}, log_prob=logp,
+                   extras=extras, next_state=nxt)
 
     def act_eval(self, params, stats, obs, state, key, deterministic) -> jax.Array:
         """One tree per env; envs with ``deterministic`` act with the weighted mean."""
         del obs
         k_tree, k_choice = jax.random.split(key)
-        tree, logits = self._tree_and_logits(params, stats, state, k_tree)
+        tree, logits, _ = self._tree_and_logits(params, stats, state, k_tree)
         _, det = softtreemax.choose(logits, tree.candidates, k_choice, "mean")
         _, sto = softtreemax.choose(logits, tree.candidates, k_choice, "sample")
         return jnp.where(deterministic[:, None], det, sto)
@@ -262,9 +278,9 @@ class TreePolicy(BasePolicy):
                                      self.action_high)  # (B, K)
         if self.cfg.tree.mean_candidate:  # candidate 1 was not sampled: no density correction
             proposal = proposal.at[:, 0].set(tree.log_prob[:, 0])
-        corrected = softtreemax.corrected_logits(self.logits(params, tree), proposal, tree.log_prob)
-        cand_entropy = jnp.mean(softtreemax.entropy(corrected))
-        return Terms(log_prob=softtreemax.log_prob(corrected, record["choice"]),
+        logp, dist = self.estimator(self.logits(params, tree), proposal, tree.log_prob, record["choice"])
+        cand_entropy = jnp.mean(softtreemax.entropy(dist))
+        return Terms(log_prob=logp,
                      entropy=jnp.mean(networks.gaussian_entropy(std)),
                      bonus=self.cfg.tree.candidate_ent_coef * cand_entropy,
                      metrics={"candidate_entropy": cand_entropy, "beta": self.beta(params)})
@@ -278,6 +294,7 @@ class TreePolicy(BasePolicy):
         return {**super().describe(),
                 "tree": {"branching": list(self.shape.branching), "variant": t.variant,
                          "behaviour": t.behaviour, "leaf": t.leaf, "max_width": t.max_width,
+                         "estimator": t.estimator,
                          "edges": self.shape.edges, "leaves": self.shape.num_leaves,
                          "physics_steps_per_decision": self.task_steps_per_decision
                          * self.task.n_substeps}}

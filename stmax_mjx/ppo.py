@@ -58,7 +58,7 @@ class Transition:
       obs: (T, E, D) normalised observation the action was chosen at.
       raw_obs: (T, E, D) the same, unnormalised (to update the normaliser).
       record: the policy's record of each decision (`policies.Act.record`), read by its ``terms``.
-      log_prob: (T, E) log-probability of each decision under the acting policy.
+      log_prob: (T, E) or (T, E, P) log-probability of each decision under the acting policy.
       value: (T, E) critic at ``obs``.
       next_value: (T, E) critic at the observation the step reached (the final one if it ended).
       reward: (T, E) scaled reward.
@@ -115,6 +115,10 @@ def loss(policy: BasePolicy, params: dict[str, Any], mb: dict[str, Any], cfg: PP
     acting time, ``advantage`` (B,), ``target`` (B,) value targets. The policy scores its records
     (`BasePolicy.terms`); the loss is
     ``pg_loss + vf_coef * v_loss - ent_coef * entropy - bonus`` (the bonus is the policy's own).
+    A log-probability of P parts, (B, P), gives ``pg_loss`` as the sum of each part's clipped
+    surrogate: its gradient at ratio 1 is the whole log-probability's score, while each ratio is
+    kept within the clip range on its own. ``approx_kl`` and ``clip_frac`` are then of the whole
+    ratio (the product of the parts').
     """
     terms = policy.terms(params, mb["obs"], mb["record"])
     log_ratio = terms.log_prob - mb["log_prob"]
@@ -122,8 +126,15 @@ def loss(policy: BasePolicy, params: dict[str, Any], mb: dict[str, Any], cfg: PP
     adv = mb["advantage"]
     if cfg.normalize_advantages:
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-    pg_loss = -jnp.mean(jnp.minimum(ratio * adv,
-                                    jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
+    if log_ratio.ndim == 1:
+        pg_loss = -jnp.mean(jnp.minimum(ratio * adv,
+                                        jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
+    else:  # parts of the log-probability, each ratio clipped on its own
+        a = adv[:, None]
+        pg_loss = -jnp.mean(jnp.sum(jnp.minimum(
+            ratio * a, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * a), axis=-1))
+        log_ratio = jnp.sum(log_ratio, axis=-1)
+        ratio = jnp.exp(log_ratio)
     v_loss = 0.5 * jnp.mean((policy.value(params, mb["obs"]) - mb["target"]) ** 2)
     total = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * terms.entropy - terms.bonus
     return total, {
@@ -209,7 +220,10 @@ class PPO:
             obs = pol.normalize(ts.obs_stats, obs_raw)
             act = pol.act(ts.params, ts.obs_stats, obs_raw, env.env, k)
             value = pol.value(ts.params, obs)
-            env, info = self.env.step(env, act.action)
+            if act.next_state is None:
+                env, info = self.env.step(env, act.action)
+            else:  # the policy has stepped the executed action already
+                env, info = self.env.advance(env, act.next_state)
             next_value = pol.value(ts.params, pol.normalize(ts.obs_stats, info.obs))
             done = info.terminated | info.truncated
             ep_ret = ep_ret + info.reward

@@ -8,12 +8,13 @@ With leaf returns ``G = R + gamma^d W(s_d)`` (``alive`` leaves only bootstrap) a
 
 A candidate with no valid leaf gets ``l_k = NO_LEAF`` (-1e9, probability 0); if none has one, all
 logits are 0 (uniform).
-Acting samples ``k* ~ softmax(l)``. For PPO, with the proposal's current and acting-time
-log-probabilities of the candidates,
+Acting samples ``k* ~ softmax(l)``. PPO's log-probability of a decision is one of `ESTIMATORS`
+(``tree.estimator``): ``snis``,
 
     log pi(k*|s) = log softmax_k(l_k + log pi_phi(a_k|s) - log pi_phi_old(a_k|s))[k*]
 
-whose correction term is zero at the acting parameters.
+whose correction term is zero at the acting parameters, or ``exact``, the log-probability of the
+K candidates and the choice, ``sum_j log pi_phi(a_j|s) + log softmax(l)[k*]``.
 """
 
 from __future__ import annotations
@@ -81,3 +82,30 @@ def choose(l: jax.Array, candidates: jax.Array, key: jax.Array, mode: str) -> tu
         p = jax.nn.softmax(l, axis=-1)
         return k, jnp.sum(p[..., None] * candidates, axis=-2)
     return k, jnp.take_along_axis(candidates, k[..., None, None], axis=-2)[..., 0, :]
+
+
+# -- estimators: the log-probability PPO ratios ---------------------------------------------------
+# Each maps (logits l (..., K) under the current leaf score and beta, the proposal's current and
+# acting-time log-densities of the candidates (..., K), the chosen index k*) to
+# (log-probability parts (..., P), logits of the candidate distribution whose entropy is reported).
+# PPO clips each part's ratio on its own (`stmax_mjx.ppo.loss`); at the acting parameters
+# (current = acting densities) the parts are the acting-time log-probabilities.
+
+
+def snis_log_prob(l, log_prob_new, log_prob_old, choice):
+    """One part, ``log softmax(l + log pi_phi(a_k) - log pi_phi_old(a_k))[k*]``: the tilted
+    distribution pi_phi e^l / Z estimated by self-normalised importance weights over the K candidates.
+    Consistent as K -> infinity; at finite K its proposal gradient is biased (docs/algorithm.md)."""
+    corrected = corrected_logits(l, log_prob_new, log_prob_old)
+    return log_prob(corrected, choice)[..., None], corrected
+
+
+def exact_log_prob(l, log_prob_new, log_prob_old, choice):
+    """Two parts of the probability of the augmented action (the K i.i.d. candidates and the
+    choice among them): ``sum_j log pi_phi(a_j)`` and ``log softmax(l)[k*]``. Their sum is the
+    exact log-probability of what the policy drew, so its score is unbiased at every K."""
+    del log_prob_old
+    return jnp.stack([jnp.sum(log_prob_new, axis=-1), log_prob(l, choice)], axis=-1), l
+
+
+ESTIMATORS = {"snis": snis_log_prob, "exact": exact_log_prob}

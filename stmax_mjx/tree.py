@@ -10,8 +10,10 @@ batched call of ``task.step`` over the whole frontier (under ``vmap`` over envs,
 widths are static; no Python loop runs over envs, nodes or samples.
 
 A leaf's partial return is ``R = sum_{t<d} gamma^t r_t`` along its path; ``alive`` says whether the path
-reached depth d without an episode end (then the leaf bootstraps: ``G = R + gamma^d W(s_d)``); a node
-whose physics became non-finite is invalid. With ``max_width`` a level that would exceed it keeps
+reached depth d without terminating (then the leaf bootstraps: ``G = R + gamma^d W(s_d)``). Only
+termination ends a path: the episode's time limit is not part of the dynamics, so a path that
+crosses it goes on (and bootstraps) as the value target of GAE does at a truncation. A node whose
+physics became non-finite is terminated and invalid. With ``max_width`` a level that would exceed it keeps
 ``max_width`` nodes sampled without replacement (Gumbel top-k) from ``softmax(R + gamma^l W(node))``,
 each survivor keeping its root candidate.
 """
@@ -118,7 +120,7 @@ class Tree:
       log_prob: (K,) log-probability of each candidate under the proposal that drew it.
       leaf_obs: (L, D) observation at each leaf (raw; normalise before scoring).
       partial_return: (L,) ``sum_{t<d} gamma^t r_t`` along the path (nothing after an episode end).
-      alive: (L,) the path reached depth d without an episode end (the leaf bootstraps).
+      alive: (L,) the path reached depth d without terminating (the leaf bootstraps).
       leaf_candidate: (L,) int32 index of the leaf's root candidate.
       valid: (L,) bool, no node on the path became non-finite.
     """
@@ -184,7 +186,8 @@ def expand(
     action_low: jax.Array,
     action_high: jax.Array,
     reward_scale: float = 1.0,
-) -> Tree:
+    return_children: bool = False,
+) -> Tree | tuple[Tree, State]:
     """Expand the sampled tree below one root ``State`` (``vmap`` this over envs).
 
     ``step`` is the task's step over a batch of nodes (``jax.vmap(task.step)``); each level calls it
@@ -192,7 +195,9 @@ def expand(
 
     ``reward_scale`` multiplies the rewards summed into the partial returns (the learner's reward
     scaling, so that returns and the value leaf are in the same units). ``score`` (the leaf score on
-    raw observations) is needed only for pruning.
+    raw observations) is needed only for pruning. ``return_children``: also return the K states the
+    root candidates reached (level 1, (K,)), from which the chosen one can be executed without
+    stepping it again.
     """
     K = shape.num_candidates
     keys = jax.random.split(key, 2 * shape.depth + 1)
@@ -202,8 +207,9 @@ def expand(
         u0, a0, lp0 = propose(obs[:1], keys[0], mean=True)
         u, cand, logp = u.at[0].set(u0[0]), cand.at[0].set(a0[0]), logp.at[0].set(lp0[0])
     nodes = step(jax.tree.map(lambda x: jnp.broadcast_to(x, (K,) + x.shape), root), cand)
+    children = nodes
     ret = reward_scale * nodes.reward
-    alive = ~nodes.done
+    alive = ~nodes.terminated  # a time limit is not part of the dynamics: only termination ends a path
     valid = ~nodes.nonfinite
     origin = jnp.arange(K, dtype=jnp.int32)
     action = cand
@@ -222,7 +228,7 @@ def expand(
             action = jax.random.uniform(k_act, action.shape, minval=action_low, maxval=action_high)
         nodes = step(nodes, action)
         ret = ret + (gamma**level) * reward_scale * jnp.where(alive, nodes.reward, 0.0)
-        alive = alive & ~nodes.done
+        alive = alive & ~nodes.terminated
         valid = valid & ~nodes.nonfinite
         if shape.max_width and n > shape.max_width:
             w = score(nodes.obs) if score is not None else jnp.zeros(n)
@@ -232,5 +238,6 @@ def expand(
             _, keep = jax.lax.top_k(priority + gumbel, shape.max_width)
             nodes, ret, alive, valid, origin, action = _take(
                 (nodes, ret, alive, valid, origin, action), keep)
-    return Tree(u=u, candidates=cand, log_prob=logp, leaf_obs=nodes.obs, partial_return=ret,
+    tree = Tree(u=u, candidates=cand, log_prob=logp, leaf_obs=nodes.obs, partial_return=ret,
                 alive=alive, leaf_candidate=origin, valid=valid)
+    return (tree, children) if return_children else tree

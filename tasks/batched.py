@@ -84,7 +84,12 @@ class BatchedEnv:
 
     def step(self, state: BatchState, action: jax.Array) -> tuple[BatchState, StepInfo]:
         """Step every env with ``action`` (E, action_size); ended envs restart from the pool."""
-        nxt = jax.vmap(self.task.step)(state.env, action)
+        return self.advance(state, jax.vmap(self.task.step)(state.env, action))
+
+    def advance(self, state: BatchState, nxt: State) -> tuple[BatchState, StepInfo]:
+        """Move every env to ``nxt`` (E,), the states its step reached (computed elsewhere, e.g. by
+        a look-ahead tree that already stepped the executed action); ended envs restart from the
+        pool. `step` is ``advance`` of ``vmap(task.step)``."""
         key, k_idx = jax.random.split(state.key)
         done = nxt.done
 

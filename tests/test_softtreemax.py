@@ -230,11 +230,16 @@ def _cfg(**tree):
 
 
 @functools.cache
+def _ppo_and_collect(leaf: str):
+    ppo = PPO(_cfg(depth=2, branching=[3, 2], leaf=leaf, beta_init=1.5, leaf_hidden=[8]))
+    return ppo, jax.jit(ppo.init)(jax.random.key(0)), jax.jit(ppo.collect)
+
+
+@functools.cache
 def _collected(leaf: str):
     """(ppo, train state, minibatch of the whole rollout) for a depth-2 tree on pendulum."""
-    ppo = PPO(_cfg(depth=2, branching=[3, 2], leaf=leaf, beta_init=1.5, leaf_hidden=[8]))
-    ts = jax.jit(ppo.init)(jax.random.key(0))
-    ts, batch, _ = jax.jit(ppo.collect)(ts)
+    ppo, ts, collect = _ppo_and_collect(leaf)
+    ts, batch, _ = collect(ts)
     p = ppo.cfg.ppo
     adv, target = gae(batch.reward, batch.value, batch.next_value, batch.terminated, batch.done,
                       p.gamma, p.gae_lambda)
@@ -489,3 +494,23 @@ def test_mean_candidate_has_no_density_correction_in_the_loss():
         (_, metrics), _ = _loss_fn(_ppo_with("value", mean_candidate=flag))(moved, mb)
         np.testing.assert_allclose(float(metrics["candidate_entropy"]), _np_entropy(logits + d),
                                    rtol=1e-4, err_msg=f"mean_candidate={flag}")
+
+
+def test_executed_step_from_the_tree_equals_stepping_the_env():
+    """Training executes the chosen candidate's state from the tree's first level instead of
+    stepping the env again: the rollout (transitions, env states, auto-resets at the time limit)
+    equals the one that steps the env with the chosen action, to float32 rounding."""
+    ppo, ts, collect = _ppo_and_collect("value")
+    limit = ppo.task.episode_length
+    near = jnp.where(jnp.arange(ppo.cfg.env.num_envs) % 2 == 0, limit - 2, 5)
+    ts = ts.replace(env=ts.env.replace(env=ts.env.env.replace(step=near.astype(jnp.int32))))
+    stepping = PPO(ppo.cfg)
+    stepping.policy.execute_from_tree = False
+    a = jax.device_get(collect(ts))
+    b = jax.device_get(jax.jit(stepping.collect)(ts))
+    assert bool(np.asarray(a[1].done).any()), "episodes end inside the rollout"
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        if jnp.issubdtype(x.dtype, jnp.floating):
+            np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-6)
+        elif not jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+            np.testing.assert_array_equal(x, y)

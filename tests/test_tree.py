@@ -276,24 +276,55 @@ def test_expanded_returns_equal_c_mujoco(name):
 
 
 @pytest.mark.parametrize("edges_left", [1, 2])
-def test_episode_end_inside_the_tree_stops_the_bootstrap(edges_left):
-    """Root ``edges_left`` steps before the time limit: the edge that reaches it truncates; later
-    rewards are not summed and the leaf does not bootstrap."""
+def test_time_limit_inside_the_tree_does_not_end_a_path(edges_left):
+    """Root ``edges_left`` steps before the time limit: the edge that reaches it truncates the
+    episode, but the tree's paths go on through it (every reward summed, every leaf bootstraps),
+    as dm-control's own stepping past the limit gives."""
     name, branching = "cartpole-swingup", BRUTE["cartpole-swingup"]
     task = _task(name)
     root = _root(name, step=task.episode_length - edges_left)
     assert not bool(root.done)
     tree = _np(_expand_fn(name, branching)(root, jax.random.key(0), SCALE))
-    assert not tree.alive.any() and tree.valid.all()
+    assert tree.alive.all() and tree.valid.all()
     for i, path in enumerate(_paths(branching)):
         rewards, ended, obs = _dm_control_reference(name, root, _actions(path))
         assert ended.tolist() == [t >= edges_left - 1 for t in range(len(branching))]
-        want = SCALE * sum(GAMMA**t * rewards[t] for t in range(edges_left))
+        want = SCALE * sum(GAMMA**t * r for t, r in enumerate(rewards))
         np.testing.assert_allclose(tree.partial_return[i], want, rtol=RTOL, atol=SCALE * ATOL)
-        np.testing.assert_allclose(tree.leaf_obs[i], obs, rtol=RTOL, atol=ATOL)  # still stepped
+        np.testing.assert_allclose(tree.leaf_obs[i], obs, rtol=RTOL, atol=ATOL)
     w = np.full(tree.partial_return.shape, 123.0, np.float32)
     g = softtreemax.leaf_returns(tree.partial_return, tree.alive, w, GAMMA, len(branching))
-    np.testing.assert_array_equal(g, tree.partial_return)
+    np.testing.assert_allclose(g, tree.partial_return + GAMMA ** len(branching) * w, rtol=1e-6)
+
+
+def _terminating_step(state, action):
+    """Chain ``x' = x + a``, reward ``1 + x'``, terminated once ``x' > 0.35``."""
+    x = state.data + action[0]
+    return state.replace(data=x, obs=x[None], reward=1.0 + x, terminated=x > 0.35)
+
+
+def test_termination_inside_the_tree_ends_the_path():
+    """The step that terminates still pays its reward; the path then sums nothing more and its
+    leaf does not bootstrap (hand-computed returns on the chain, PRUNE_* action grids)."""
+    shape = TreeShape((3, 2), behaviour="proposal")
+    lo, hi = np.array([-2.0], np.float32), np.array([2.0], np.float32)
+    tree = _np(jax.jit(lambda k: expand(shape, jax.vmap(_terminating_step), _chain_state(0.0), k,
+                                        _prune_propose, None, GAMMA, lo, hi))(jax.random.key(0)))
+    want_ret, want_alive = [], []
+    for k in range(3):
+        for j in range(2):
+            x1 = PRUNE_ROOT[k]
+            x2 = x1 + PRUNE_LEVEL[j]
+            if x1 > 0.35:
+                want_ret.append(1 + x1)
+                want_alive.append(False)
+            else:
+                want_ret.append(1 + x1 + GAMMA * (1 + x2))
+                want_alive.append(x2 <= 0.35)
+    assert not all(want_alive) and any(want_alive) and sum(not a for a in want_alive) > 2
+    np.testing.assert_allclose(tree.partial_return, want_ret, rtol=1e-6)
+    np.testing.assert_array_equal(tree.alive, want_alive)
+    assert tree.valid.all()
 
 
 def test_nonfinite_nodes_are_masked_out():
