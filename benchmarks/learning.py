@@ -8,7 +8,8 @@
 
 Each (task, depth) is one `stmax train` run with ``--seeds N`` vmapped seeds (the task's config with
 its GPU-sized top level unless ``--preset`` says otherwise, ``tree.depth`` set, plus ``--set``
-overrides), written to ``DIR/<task>-depth<d>[-E]/`` (``-E`` for the E-variant). The script then
+overrides), written to ``DIR/<task>-depth<d>[-E][-exact][-TAG]/`` (``-E`` for the E-variant,
+``-exact`` for the exact estimator, ``--tag TAG``). The script then
 prints a table (deterministic evaluation return, mean +- std over seeds, at the end and at fixed
 env-step budgets; task steps per decision; env steps per second of training; wall-clock; peak device
 memory), writes ``DIR/learning.json`` and, per task, ``DIR/learning-<task>-steps.png`` and
@@ -71,9 +72,13 @@ def at_budget(c: dict[str, list[float]], steps: int) -> tuple[float, float] | No
     return c["mean"][idx[-1]], c["std"][idx[-1]]
 
 
-def run_name(cfg: config.Config) -> str:
+def run_name(cfg: config.Config, tag: str = "") -> str:
     name = f"{cfg.task}-depth{cfg.tree.depth}"
-    return name + "-E" if cfg.tree.depth and cfg.tree.variant == "E" else name
+    if cfg.tree.depth and cfg.tree.variant == "E":
+        name += "-E"
+    if cfg.tree.depth and cfg.tree.estimator != "snis":
+        name += f"-{cfg.tree.estimator}"
+    return f"{name}-{tag}" if tag else name
 
 
 def task_steps_per_decision(cfg: config.Config) -> int:
@@ -152,7 +157,9 @@ def result(run_dir: pathlib.Path, budgets: list[int]) -> dict:
             "task": cfg.task, "depth": cfg.tree.depth, "variant": cfg.tree.variant if cfg.tree.depth else "",
             "branching": list(cfg.tree.shape_branching()), "seeds": cfg.train.num_seeds,
             "task_steps_per_decision": task_steps_per_decision(cfg), "run": run_dir.name,
+            "estimator": cfg.tree.estimator if cfg.tree.depth else "",
             "summary": summary, "curve": c, "curve_sample": curve(run_dir, "sample"),
+            "curve_proposal": curve(run_dir, "proposal"),
             "budgets": {str(b): at_budget(c, b) for b in budgets}}
 
 
@@ -184,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE")
     p.add_argument("--out", default="benchmarks/results/learning")
     p.add_argument("--force", action="store_true", help="retrain runs that already exist")
+    p.add_argument("--tag", default="", help="suffix of the run directories' names (<task>-depth<d>-TAG)")
     p.add_argument("--report", action="store_true",
                    help="train nothing: table and plots of the run directories in --out")
     p.add_argument("--compile-cache", metavar="DIR", help="JAX persistent compilation cache directory")
@@ -232,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
                     for task in args.tasks for depth in depths]
         except (ValueError, config.ConfigError) as e:  # every config is checked before any training
             p.error(str(e))
-        runs = [(cfg, out / run_name(cfg)) for cfg in cfgs]
+        runs = [(cfg, out / run_name(cfg, args.tag)) for cfg in cfgs]
         try:  # every run directory is checked before any training too
             actions = [plan(cfg, d, args.force) for cfg, d in runs]
         except ValueError as e:

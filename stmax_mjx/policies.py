@@ -11,7 +11,7 @@ their arguments (jit and vmap them):
 
     init(key_actor, key_critic) -> params
     act(params, stats, obs, state, key, mode) -> Act      one action per env of a batch (E,)
-    act_eval(params, stats, obs, state, key, deterministic) -> actions (E, A)
+    act_eval(params, stats, obs, state, key, which) -> actions (E, A)
     terms(params, obs, record) -> Terms                    what the PPO loss needs of stored steps
     value(params, obs) -> values
 
@@ -38,9 +38,9 @@ from stmax_mjx.tree import Tree, TreeShape, expand, flat_batched
 
 # Evaluation modes. ``sample`` draws from the policy; ``mean`` executes the Gaussian's squashed mean
 # (depth 0) or the softmax-weighted mean of the tree's candidates; ``argmax`` the most probable
-# candidate. Training evaluates `TRAIN_EVAL_MODES` (the deterministic mode first).
+# candidate. Training evaluates each policy's ``train_eval_modes``: the deterministic mode, the
+# stochastic one and, for the tree, ``proposal``: the proposal's squashed mean alone, no tree.
 MODES = softtreemax.EVAL_MODES
-TRAIN_EVAL_MODES = ("mean", "sample")
 
 
 @struct.dataclass
@@ -87,6 +87,7 @@ class BasePolicy:
 
     modes: tuple[str, ...] = ()
     deterministic_mode = "mean"
+    train_eval_modes: tuple[str, ...] = ("mean", "sample")
     needs_state = False
 
     def __init__(self, cfg: Config, task: Any):
@@ -145,10 +146,11 @@ class GaussianPolicy(BasePolicy):
         action, u, logp = self.sample_proposal(params, self.normalize(stats, obs), key, mode == "mean")
         return Act(action=action, record={"u": u}, log_prob=logp, extras={})
 
-    def act_eval(self, params, stats, obs, state, key, deterministic) -> jax.Array:
+    def act_eval(self, params, stats, obs, state, key, which) -> jax.Array:
+        """Actions (E, A) of each env's train-time evaluation mode, ``train_eval_modes[which]``."""
         del state
         mean, std = self.proposal(params, self.normalize(stats, obs))
-        u = jnp.where(deterministic[:, None], mean, mean + std * jax.random.normal(key, mean.shape))
+        u = jnp.where((which == 0)[:, None], mean, mean + std * jax.random.normal(key, mean.shape))
         return networks.squash(u, self.action_low, self.action_high)
 
     def terms(self, params, obs, record) -> Terms:
@@ -169,6 +171,7 @@ class TreePolicy(BasePolicy):
     correction term is zero at the acting parameters (docs/algorithm.md)."""
 
     modes = MODES
+    train_eval_modes = ("mean", "sample", "proposal")
     needs_state = True
     # In modes that execute one of the candidates (sample, argmax), `act` returns the state that
     # candidate reached in the tree's first level as `Act.next_state`: the env does not step again.
@@ -262,14 +265,15 @@ class TreePolicy(BasePolicy):
         return Act(action=action, record={"tree": tree, "choice": choice}, log_prob=logp,
                    extras=extras, next_state=nxt)
 
-    def act_eval(self, params, stats, obs, state, key, deterministic) -> jax.Array:
-        """One tree per env; envs with ``deterministic`` act with the weighted mean."""
-        del obs
+    def act_eval(self, params, stats, obs, state, key, which) -> jax.Array:
+        """One tree per env, acting by ``train_eval_modes[which]``: the weighted mean, a sample, or
+        the proposal's mean alone (tree-free)."""
         k_tree, k_choice = jax.random.split(key)
         tree, logits, _ = self._tree_and_logits(params, stats, state, k_tree)
         _, det = softtreemax.choose(logits, tree.candidates, k_choice, "mean")
         _, sto = softtreemax.choose(logits, tree.candidates, k_choice, "sample")
-        return jnp.where(deterministic[:, None], det, sto)
+        alone, _, _ = self.sample_proposal(params, self.normalize(stats, obs), key, mean=True)
+        return jnp.where((which == 0)[:, None], det, jnp.where((which == 1)[:, None], sto, alone))
 
     def terms(self, params, obs, record) -> Terms:
         tree = record["tree"]

@@ -291,18 +291,19 @@ class PPO:
     # -- evaluation ---------------------------------------------------------------------------
 
     def evaluate(self, ts: TrainState, key: jax.Array) -> dict[str, jax.Array]:
-        """Returns of full episodes from fresh resets, ``{"mean": (N,), "sample": (N,)}`` with
-        N = eval.num_envs: the policy's deterministic mode and its stochastic one, from the same
-        starts, side by side in one scan of ``episode_length`` steps."""
-        n = self.cfg.eval.num_envs
+        """Returns of full episodes from fresh resets, ``{mode: (N,)}`` for the policy's
+        ``train_eval_modes`` (``mean``: deterministic, ``sample``: stochastic, and for the tree
+        ``proposal``: the proposal alone) with N = eval.num_envs, from the same starts, side by side
+        in one scan of ``episode_length`` steps."""
+        n, modes = self.cfg.eval.num_envs, self.policy.train_eval_modes
         k_reset, k_act = jax.random.split(key)
         state = jax.vmap(self.task.reset)(jax.random.split(k_reset, n))
-        state = jax.tree.map(lambda x: jnp.concatenate([x, x]), state)  # same starts, both modes
-        deterministic = jnp.arange(2 * n) < n
+        state = jax.tree.map(lambda x: jnp.concatenate([x] * len(modes)), state)  # same starts
+        which = jnp.arange(len(modes) * n) // n
 
         def act(state, k):
-            return self.policy.act_eval(ts.params, ts.obs_stats, state.obs, state, k, deterministic), {}
+            return self.policy.act_eval(ts.params, ts.obs_stats, state.obs, state, k, which), {}
 
         keys = jax.random.split(k_act, self.task.episode_length)
         ret, _, _ = episode_returns(act, jax.vmap(self.task.step), state, keys)
-        return {"mean": ret[:n], "sample": ret[n:]}
+        return {m: ret[i * n:(i + 1) * n] for i, m in enumerate(modes)}

@@ -28,7 +28,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from stmax_mjx import checkpoint, config
-from stmax_mjx.policies import TRAIN_EVAL_MODES
 from stmax_mjx.ppo import PPO, TrainState
 
 # Evaluation keys are seeded apart from training's: train-time evaluation uses seed + this offset,
@@ -112,7 +111,7 @@ class Trainer:
         ``keys``: one per seed, `eval_keys` of the run's config."""
         f = self._compiled.get("evaluate")
         out = f.result()(ts, keys) if f is not None else self._evaluate(ts, keys)
-        return {m: np.asarray(out[m]) for m in TRAIN_EVAL_MODES}
+        return {m: np.asarray(v) for m, v in out.items()}
 
     @classmethod
     def for_config(cls, cfg: config.Config) -> Trainer:
