@@ -81,8 +81,11 @@ def run_name(cfg: config.Config, tag: str = "") -> str:
     return f"{name}-{tag}" if tag else name
 
 
-def task_steps_per_decision(cfg: config.Config) -> int:
-    """Task steps one agent decision costs: the tree's edges plus the executed step."""
+def task_steps_per_decision(cfg: config.Config, summary: dict | None = None) -> int:
+    """Task steps one training decision cost: as the run's summary says, else (runs that predate
+    that field) the tree's edges plus the executed step."""
+    if summary and summary.get("task_steps_per_decision"):
+        return int(summary["task_steps_per_decision"])
     t = cfg.tree
     if not t.depth:
         return 1
@@ -156,7 +159,7 @@ def result(run_dir: pathlib.Path, budgets: list[int]) -> dict:
             "resumed_from": json.loads(resumed.read_text()) if resumed.is_file() else [],
             "task": cfg.task, "depth": cfg.tree.depth, "variant": cfg.tree.variant if cfg.tree.depth else "",
             "branching": list(cfg.tree.shape_branching()), "seeds": cfg.train.num_seeds,
-            "task_steps_per_decision": task_steps_per_decision(cfg), "run": run_dir.name,
+            "task_steps_per_decision": task_steps_per_decision(cfg, summary), "run": run_dir.name,
             "estimator": cfg.tree.estimator if cfg.tree.depth else "",
             "summary": summary, "curve": c, "curve_sample": curve(run_dir, "sample"),
             "curve_proposal": curve(run_dir, "proposal"),

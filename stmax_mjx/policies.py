@@ -123,8 +123,14 @@ class BasePolicy:
 
     @property
     def task_steps_per_decision(self) -> int:
-        """Task steps one decision costs: the tree's edges (if any) plus the executed step."""
+        """Task steps one decision costs in evaluation: the tree's edges (if any) plus the
+        executed step."""
         return 1
+
+    @property
+    def training_task_steps_per_decision(self) -> int:
+        """The same in training, where a tree's chosen child is executed without a further step."""
+        return self.task_steps_per_decision
 
     def describe(self) -> dict[str, Any]:
         """The policy's settings, for evaluation and recording summaries."""
@@ -292,6 +298,10 @@ class TreePolicy(BasePolicy):
     @property
     def task_steps_per_decision(self) -> int:
         return self.shape.edges + 1
+
+    @property
+    def training_task_steps_per_decision(self) -> int:
+        return self.shape.edges + (0 if self.execute_from_tree else 1)
 
     def describe(self) -> dict[str, Any]:
         t = self.cfg.tree

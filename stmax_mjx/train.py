@@ -377,6 +377,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
         "compile_s": dict(trainer.compile_seconds) if compiling else {},
         "steps_per_s": (done_iters - k) * steps_per_iter * cfg.train.num_seeds / steady_time
         if done_iters > k and steady_time > 0 else None,
+        "task_steps_per_decision": trainer.ppo.policy.training_task_steps_per_decision,
         "device": jax.devices()[0].device_kind, "peak_device_bytes": device_peak_bytes(),
         "complete": end == n_iter,
     }
