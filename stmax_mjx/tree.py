@@ -1,4 +1,4 @@
-"""Sampled look-ahead trees through the task's physics (DESIGN.md §1).
+"""Sampled look-ahead trees through the task's physics (docs/algorithm.md).
 
 For a root state ``s`` the tree has ``K = branching[0]`` root candidates ``a_1..a_K`` drawn from the
 proposal, then levels ``2..d`` where every frontier node is copied ``branching[l-1]`` times and each copy
@@ -10,8 +10,10 @@ batched call of ``task.step`` over the whole frontier (under ``vmap`` over envs,
 widths are static; no Python loop runs over envs, nodes or samples.
 
 A leaf's partial return is ``R = sum_{t<d} gamma^t r_t`` along its path; ``alive`` says whether the path
-reached depth d without an episode end (then the leaf bootstraps: ``G = R + gamma^d W(s_d)``); a node
-whose physics became non-finite is invalid. With ``max_width`` a level that would exceed it keeps
+reached depth d without terminating (then the leaf bootstraps: ``G = R + gamma^d W(s_d)``). Only
+termination ends a path: the episode's time limit is not part of the dynamics, so a path that
+crosses it goes on (and bootstraps) as the value target of GAE does at a truncation. A node whose
+physics became non-finite is terminated and invalid. With ``max_width`` a level that would exceed it keeps
 ``max_width`` nodes sampled without replacement (Gumbel top-k) from ``softmax(R + gamma^l W(node))``,
 each survivor keeping its root candidate.
 """
@@ -27,7 +29,16 @@ from flax import struct
 
 from tasks.base import State
 
+# Actions below the root: proposal samples, parent action + Gaussian noise, or uniform in the box.
 BEHAVIOURS = ("proposal", "gaussian", "uniform")
+
+
+class TreeShapeError(ValueError):
+    """A tree setting is impossible; ``key`` names the setting (``branching``, ``max_width``, ...)."""
+
+    def __init__(self, key: str, message: str):
+        super().__init__(f"{key}: {message}")
+        self.key, self.message = key, message
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,12 +60,18 @@ class TreeShape:
     mean_candidate: bool = False
 
     def __post_init__(self) -> None:
+        """Every check of the tree's settings (the config reports them under ``tree.<key>``)."""
         if not self.branching or any(b < 1 for b in self.branching):
-            raise ValueError(f"branching must be positive widths, got {self.branching}")
+            raise TreeShapeError("branching", f"must be positive widths, got {list(self.branching)}")
         if self.behaviour not in BEHAVIOURS:
-            raise ValueError(f"behaviour must be one of {BEHAVIOURS}, got {self.behaviour!r}")
+            raise TreeShapeError("behaviour", f"must be one of {BEHAVIOURS}, got {self.behaviour!r}")
+        if self.max_width < 0:
+            raise TreeShapeError("max_width", f"must be >= 0, got {self.max_width}")
         if self.max_width and self.max_width < self.branching[0]:
-            raise ValueError(f"max_width {self.max_width} is below the root width {self.branching[0]}")
+            raise TreeShapeError("max_width", f"{self.max_width} is below the root width "
+                                 f"{self.branching[0]} (the root candidates are never pruned)")
+        if not self.gaussian_sigma > 0:
+            raise TreeShapeError("gaussian_sigma", f"must be > 0, got {self.gaussian_sigma}")
 
     @property
     def depth(self) -> int:
@@ -103,7 +120,7 @@ class Tree:
       log_prob: (K,) log-probability of each candidate under the proposal that drew it.
       leaf_obs: (L, D) observation at each leaf (raw; normalise before scoring).
       partial_return: (L,) ``sum_{t<d} gamma^t r_t`` along the path (nothing after an episode end).
-      alive: (L,) the path reached depth d without an episode end (the leaf bootstraps).
+      alive: (L,) the path reached depth d without terminating (the leaf bootstraps).
       leaf_candidate: (L,) int32 index of the leaf's root candidate.
       valid: (L,) bool, no node on the path became non-finite.
     """
@@ -169,7 +186,8 @@ def expand(
     action_low: jax.Array,
     action_high: jax.Array,
     reward_scale: float = 1.0,
-) -> Tree:
+    return_children: bool = False,
+) -> Tree | tuple[Tree, State]:
     """Expand the sampled tree below one root ``State`` (``vmap`` this over envs).
 
     ``step`` is the task's step over a batch of nodes (``jax.vmap(task.step)``); each level calls it
@@ -177,7 +195,9 @@ def expand(
 
     ``reward_scale`` multiplies the rewards summed into the partial returns (the learner's reward
     scaling, so that returns and the value leaf are in the same units). ``score`` (the leaf score on
-    raw observations) is needed only for pruning.
+    raw observations) is needed only for pruning. ``return_children``: also return the K states the
+    root candidates reached (level 1, (K,)), from which the chosen one can be executed without
+    stepping it again.
     """
     K = shape.num_candidates
     keys = jax.random.split(key, 2 * shape.depth + 1)
@@ -187,8 +207,9 @@ def expand(
         u0, a0, lp0 = propose(obs[:1], keys[0], mean=True)
         u, cand, logp = u.at[0].set(u0[0]), cand.at[0].set(a0[0]), logp.at[0].set(lp0[0])
     nodes = step(jax.tree.map(lambda x: jnp.broadcast_to(x, (K,) + x.shape), root), cand)
+    children = nodes
     ret = reward_scale * nodes.reward
-    alive = ~nodes.done
+    alive = ~nodes.terminated  # a time limit is not part of the dynamics: only termination ends a path
     valid = ~nodes.nonfinite
     origin = jnp.arange(K, dtype=jnp.int32)
     action = cand
@@ -207,7 +228,7 @@ def expand(
             action = jax.random.uniform(k_act, action.shape, minval=action_low, maxval=action_high)
         nodes = step(nodes, action)
         ret = ret + (gamma**level) * reward_scale * jnp.where(alive, nodes.reward, 0.0)
-        alive = alive & ~nodes.done
+        alive = alive & ~nodes.terminated
         valid = valid & ~nodes.nonfinite
         if shape.max_width and n > shape.max_width:
             w = score(nodes.obs) if score is not None else jnp.zeros(n)
@@ -217,5 +238,6 @@ def expand(
             _, keep = jax.lax.top_k(priority + gumbel, shape.max_width)
             nodes, ret, alive, valid, origin, action = _take(
                 (nodes, ret, alive, valid, origin, action), keep)
-    return Tree(u=u, candidates=cand, log_prob=logp, leaf_obs=nodes.obs, partial_return=ret,
+    tree = Tree(u=u, candidates=cand, log_prob=logp, leaf_obs=nodes.obs, partial_return=ret,
                 alive=alive, leaf_candidate=origin, valid=valid)
+    return (tree, children) if return_children else tree

@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 from stmax_mjx import config, networks, softtreemax
+from stmax_mjx.policies import GaussianPolicy
 from stmax_mjx.ppo import PPO, gae
 from stmax_mjx.tree import TreeShape, expand
 from tasks.base import State
@@ -229,30 +230,30 @@ def _cfg(**tree):
 
 
 @functools.cache
+def _ppo_and_collect(leaf: str):
+    ppo = PPO(_cfg(depth=2, branching=[3, 2], leaf=leaf, beta_init=1.5, leaf_hidden=[8]))
+    return ppo, jax.jit(ppo.init)(jax.random.key(0)), jax.jit(ppo.collect)
+
+
+@functools.cache
 def _collected(leaf: str):
     """(ppo, train state, minibatch of the whole rollout) for a depth-2 tree on pendulum."""
-    ppo = PPO(_cfg(depth=2, branching=[3, 2], leaf=leaf, beta_init=1.5, leaf_hidden=[8]))
-    ts = jax.jit(ppo.init)(jax.random.key(0))
-    ts, batch, _ = jax.jit(ppo.collect)(ts)
+    ppo, ts, collect = _ppo_and_collect(leaf)
+    ts, batch, _ = collect(ts)
     p = ppo.cfg.ppo
     adv, target = gae(batch.reward, batch.value, batch.next_value, batch.terminated, batch.done,
                       p.gamma, p.gae_lambda)
     mb = {"obs": batch.obs, "log_prob": batch.log_prob, "advantage": adv, "target": target,
-          "tree": batch.tree, "choice": batch.choice}
+          "record": batch.record}
     mb = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), mb)
     return ppo, ts, mb
 
 
 def _log_prob_fn(ppo: PPO):
-    """Mean over the batch of PPO's log pi(k*|s) (the tree branch of `PPO.loss`)."""
-    lo, hi = ppo.task.action_low, ppo.task.action_high
+    """PPO's log pi(k*|s) of each stored decision (what the loss ratios), under ``params``."""
 
     def f(params, mb):
-        mean, std = ppo.policy(params, mb["obs"])
-        tree = mb["tree"]
-        proposal = networks.log_prob(tree.u, mean[:, None], std[:, None], lo, hi)
-        cor = softtreemax.corrected_logits(ppo.tree_logits(params, tree), proposal, tree.log_prob)
-        return softtreemax.log_prob(cor, mb["choice"])
+        return ppo.policy.terms(params, mb["obs"], mb["record"]).log_prob
 
     return f
 
@@ -260,7 +261,8 @@ def _log_prob_fn(ppo: PPO):
 def test_correction_term_is_zero_at_the_acting_parameters():
     ppo, ts, mb = _collected("learned")
     B, K = ppo.cfg.batch_size, 3
-    assert mb["tree"].candidates.shape == (B, K, 1) and mb["tree"].leaf_obs.shape == (B, 6, 3)
+    tree = mb["record"]["tree"]
+    assert tree.candidates.shape == (B, K, 1) and tree.leaf_obs.shape == (B, 6, 3)
     logp = jax.jit(_log_prob_fn(ppo))(ts.params, mb)
     # Equal to float32 rounding: acting evaluates the proposal on K broadcast copies of each
     # observation and the leaf score on (E, L, D) leaves, the loss on (B, D) and (B, L, D), and XLA
@@ -308,20 +310,21 @@ def test_log_prob_gradient_matches_finite_differences(leaf):
         # grad log pi(k*|s) = grad log pi_phi(a_k*|s) - sum_k p_k grad log pi_phi(a_k|s), with p the
         # distribution over candidates (at the acting parameters softmax(l), to float32 rounding).
         lo, hi = ppo.task.action_low, ppo.task.action_high
-        mean, std = ppo.policy(params, batch["obs"])
+        mean, std = ppo.policy.proposal(params, batch["obs"])
         cor = softtreemax.corrected_logits(
-            ppo.tree_logits(params, batch["tree"]),
-            networks.log_prob(batch["tree"].u, mean[:, None], std[:, None], lo, hi),
-            batch["tree"].log_prob)
+            ppo.policy.logits(params, batch["record"]["tree"]),
+            networks.log_prob(batch["record"]["tree"].u, mean[:, None], std[:, None], lo, hi),
+            batch["record"]["tree"].log_prob)
         p_old = jax.nn.softmax(cor)
-        np.testing.assert_allclose(p_old, jax.nn.softmax(ppo.tree_logits(params, batch["tree"])),
+        np.testing.assert_allclose(p_old, jax.nn.softmax(ppo.policy.logits(params,
+                                                                           batch["record"]["tree"])),
                                    rtol=1e-5, atol=1e-7)
 
         def surrogate(actor):
             pr = {**params, "actor": actor}
-            mean, std = ppo.policy(pr, batch["obs"])
-            lp = networks.log_prob(batch["tree"].u, mean[:, None], std[:, None], lo, hi)
-            chosen = jnp.take_along_axis(lp, batch["choice"][:, None], -1)[:, 0]
+            mean, std = ppo.policy.proposal(pr, batch["obs"])
+            lp = networks.log_prob(batch["record"]["tree"].u, mean[:, None], std[:, None], lo, hi)
+            chosen = jnp.take_along_axis(lp, batch["record"]["choice"][:, None], -1)[:, 0]
             return jnp.mean(chosen - jnp.sum(jax.lax.stop_gradient(p_old) * lp, -1))
 
         want = jax.grad(surrogate)(params["actor"])
@@ -344,7 +347,7 @@ def test_depth_zero_is_plain_ppo_bit_for_bit():
     results = []
     for cfg in (default, other):
         ppo = PPO(cfg)
-        assert ppo.shape is None and ppo.leaf_net is None
+        assert isinstance(ppo.policy, GaussianPolicy)
         ts = jax.jit(ppo.init)(jax.random.key(3))
         step = jax.jit(ppo.iteration)
         history = []
@@ -365,8 +368,8 @@ def test_depth_zero_is_plain_ppo_bit_for_bit():
 def test_tree_config_reaches_the_tree_shape():
     cfg = _cfg(depth=3, branching=[6, 2], max_width=10, behaviour="gaussian", gaussian_sigma=0.2)
     ppo = PPO(cfg)
-    assert ppo.shape == TreeShape((6, 2, 2), "gaussian", 10, 0.2, False)
-    assert PPO(_cfg(depth=1, branching=[4], mean_candidate=True)).shape.mean_candidate
+    assert ppo.policy.shape == TreeShape((6, 2, 2), "gaussian", 10, 0.2, False)
+    assert PPO(_cfg(depth=1, branching=[4], mean_candidate=True)).policy.shape.mean_candidate
     assert dataclasses.replace(cfg.tree, depth=0).shape_branching() == ()
 
 
@@ -383,7 +386,8 @@ def _ppo_with(leaf: str, **tree) -> PPO:
 
 def _np_tree_logits(ppo: PPO, params, tree, variant: str) -> np.ndarray:
     """(B, K) float64 logits of the stored trees, by `_np_logits`, with W from the leaf network."""
-    net, p = (ppo.leaf_net, params["leaf"]) if ppo.leaf_net is not None else (ppo.critic, params["critic"])
+    pol = ppo.policy
+    net, p = (pol.leaf_net, params["leaf"]) if pol.leaf_net is not None else (pol.critic, params["critic"])
     w = np.asarray(net.apply(p, tree.leaf_obs), np.float64)
     gamma, depth = ppo.cfg.ppo.gamma, ppo.cfg.tree.depth
     G = np.asarray(tree.partial_return, np.float64) + np.where(np.asarray(tree.alive), gamma**depth * w, 0)
@@ -413,7 +417,7 @@ def test_acting_log_prob_and_loss_entropy_follow_the_variant_and_leaf(leaf):
     option names (learned head or critic); the loss's candidate entropy at the acting parameters is
     the C- or E-logits' entropy as configured."""
     _, ts, mb = _collected(leaf)
-    tree, choice = mb["tree"], np.asarray(mb["choice"])
+    tree, choice = mb["record"]["tree"], np.asarray(mb["record"]["choice"])
     ref = {v: _np_tree_logits(_ppo_with(leaf), ts.params, tree, v) for v in softtreemax.VARIANTS}
     assert abs(_np_entropy(ref["C"]) - _np_entropy(ref["E"])) > 1e-3, "the variants must differ here"
     acting = _np_log_softmax(ref["C"])[np.arange(len(choice)), choice]
@@ -467,7 +471,7 @@ def test_mean_candidate_has_no_density_correction_in_the_loss():
     log pi_old(a_k)) over the stored candidates, except candidate 1 with ``mean_candidate`` (not a
     sample: no correction)."""
     _, ts, mb = _collected("value")
-    tree = mb["tree"]
+    tree = mb["record"]["tree"]
     leaves, treedef = jax.tree.flatten(ts.params["actor"])
     keys = jax.random.split(jax.random.key(5), len(leaves))
     actor = jax.tree.unflatten(treedef, [x + 0.3 * jax.random.normal(k, x.shape)
@@ -476,7 +480,7 @@ def test_mean_candidate_has_no_density_correction_in_the_loss():
     ppo = _ppo_with("value")
     lo, hi = ppo.task.action_low, ppo.task.action_high
     # the proposal's density at the stored pre-squash candidates, computed here from its definition
-    mean, std = (np.asarray(x, np.float64)[:, None] for x in ppo.actor.apply(actor, mb["obs"]))
+    mean, std = (np.asarray(x, np.float64)[:, None] for x in ppo.policy.actor.apply(actor, mb["obs"]))
     u = np.asarray(tree.u, np.float64)
     half = 0.5 * (hi - lo)
     log_new = np.sum(-0.5 * ((u - mean) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi)
@@ -490,3 +494,23 @@ def test_mean_candidate_has_no_density_correction_in_the_loss():
         (_, metrics), _ = _loss_fn(_ppo_with("value", mean_candidate=flag))(moved, mb)
         np.testing.assert_allclose(float(metrics["candidate_entropy"]), _np_entropy(logits + d),
                                    rtol=1e-4, err_msg=f"mean_candidate={flag}")
+
+
+def test_executed_step_from_the_tree_equals_stepping_the_env():
+    """Training executes the chosen candidate's state from the tree's first level instead of
+    stepping the env again: the rollout (transitions, env states, auto-resets at the time limit)
+    equals the one that steps the env with the chosen action, to float32 rounding."""
+    ppo, ts, collect = _ppo_and_collect("value")
+    limit = ppo.task.episode_length
+    near = jnp.where(jnp.arange(ppo.cfg.env.num_envs) % 2 == 0, limit - 2, 5)
+    ts = ts.replace(env=ts.env.replace(env=ts.env.env.replace(step=near.astype(jnp.int32))))
+    stepping = PPO(ppo.cfg)
+    stepping.policy.execute_from_tree = False
+    a = jax.device_get(collect(ts))
+    b = jax.device_get(jax.jit(stepping.collect)(ts))
+    assert bool(np.asarray(a[1].done).any()), "episodes end inside the rollout"
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        if jnp.issubdtype(x.dtype, jnp.floating):
+            np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-6)
+        elif not jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+            np.testing.assert_array_equal(x, y)
