@@ -181,6 +181,9 @@ def plots(results: list[dict], out: pathlib.Path) -> list[pathlib.Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from tasks import small_linalg
+
+    small_linalg.install_from_env()  # before anything is lowered (see tasks/small_linalg.py)
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("tasks", nargs="*")
     p.add_argument("--depths", default="0", help="comma-separated tree depths")

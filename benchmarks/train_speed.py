@@ -239,6 +239,9 @@ def _show(row: dict[str, Any]) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from tasks import small_linalg
+
+    small_linalg.install_from_env()  # before anything is lowered (see tasks/small_linalg.py)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tasks", default="cartpole-swingup", help="comma-separated task names, or all")
     p.add_argument("--seeds", default="1,5", help="comma-separated numbers of vmapped seeds")

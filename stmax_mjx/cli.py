@@ -205,10 +205,11 @@ def main(argv: list[str] | None = None) -> int:
     from stmax_mjx.checkpoint import CheckpointError
     from stmax_mjx.config import ConfigError
     from stmax_mjx.train import RunError
-    from tasks import UnknownTaskError
+    from tasks import UnknownTaskError, small_linalg
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    small_linalg.install_from_env()  # before any task step is lowered (see tasks/small_linalg.py)
     try:
         return args.func(args)
     except (UsageError, ConfigError, RunError, CheckpointError, UnknownTaskError) as e:

@@ -39,6 +39,7 @@ from stmax_mjx import policies, train
 from stmax_mjx.config import Config
 from stmax_mjx.ppo import episode_returns
 from stmax_mjx.train import RunError, load_run_config
+from tasks import small_linalg
 
 MODES = policies.MODES
 BACKENDS = ("mjx", "dm_control")
@@ -145,6 +146,7 @@ def _model(cfg: Config) -> policies.BasePolicy:
 def load_policy(run_dir: pathlib.Path | str, checkpoint: int | None = None,
                 seed_index: int = 0) -> Policy:
     """The policy of ``seed_index`` in the checkpoint of iteration ``checkpoint`` (default: the newest)."""
+    small_linalg.install_from_env()  # before anything is lowered (see tasks/small_linalg.py)
     run_dir = pathlib.Path(run_dir)
     if not run_dir.exists():
         raise EvalError(f"run directory {run_dir} does not exist")

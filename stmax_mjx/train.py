@@ -30,6 +30,7 @@ import numpy as np
 
 from stmax_mjx import checkpoint, config
 from stmax_mjx.ppo import PPO, TrainState
+from tasks import small_linalg
 
 # Evaluation keys are seeded apart from training's: train-time evaluation uses seed + this offset,
 # `stmax eval` and `stmax record` a stream folded from the same (`evaluate.episode_keys`).
@@ -60,6 +61,7 @@ class Trainer:
     """Compiled functions of one config, shared by training, resuming and evaluation."""
 
     def __init__(self, cfg: config.Config):
+        small_linalg.install_from_env()  # before anything is lowered (see tasks/small_linalg.py)
         self.cfg = cfg
         self.ppo = PPO(cfg)
         self.init = jax.jit(jax.vmap(self.ppo.init))
@@ -322,9 +324,9 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
     compile_time = None
     steady_time = 0.0
     # Each call's metrics are fetched before the next call is dispatched, and a call's seconds run
-    # from the previous fetch (or the end of host work) to its own. Running the host one call
-    # behind gained 1% on a GPU (docs/benchmarks.md, "Training iteration"), where dispatch blocks
-    # until the call is nearly done, and there it mis-timed the calls around an evaluation.
+    # from the previous fetch (or the end of host work) to its own: on a GPU, where dispatching a
+    # call can block until it is nearly done, a host running one call behind would time each call
+    # by the dispatch of the next.
     t_mark = time.perf_counter()
 
     def finish(it: int, metrics: dict[str, jax.Array]) -> None:

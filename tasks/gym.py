@@ -40,6 +40,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 import tasks
+from tasks import small_linalg
 from tasks.base import State, Task
 from tasks.batched import BatchedEnv, BatchState
 
@@ -128,6 +129,7 @@ class TaskEnv(_HoldsState, gymnasium.Env):
     ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        small_linalg.install_from_env()  # before the step is lowered (see tasks/small_linalg.py)
         self.task_name = task_name
         self.task = tasks.load(task_name)
         self._reset_fn, self._step_fn = _single_fns(task_name)
@@ -278,6 +280,7 @@ class TaskVectorEnv(_HoldsState, VectorEnv):
     ):
         if kwargs.pop("render_mode", None) is not None:
             raise ValueError("TaskVectorEnv does not render; use TaskEnv")
+        small_linalg.install_from_env()  # before the step is lowered (see tasks/small_linalg.py)
         if kwargs:
             raise TypeError(f"unexpected arguments {sorted(kwargs)}")
         modes = (AutoresetMode.SAME_STEP, AutoresetMode.NEXT_STEP)

@@ -4,10 +4,8 @@ MJX factorises the mass matrix (``smooth.factor_m``) and the Newton solver's Hes
 (``solver._update_gradient``) with ``jax.scipy.linalg.cho_factor`` / ``cho_solve``: an ``nv x nv``
 matrix per env, with nv = 2 (cartpole) to 9 (walker, cheetah). On CUDA, JAX lowers these to
 cuSOLVER's batched ``potrf`` and cuBLAS's batched ``trsm``: each call launches several kernels
-(pointer arrays, copies, the factorisation) for matrices of a few numbers each. A GPU profile of one
-cartpole training iteration (``benchmarks/train_speed.py --profile``, H100, 2026-12-14) counted
-480 ``potrf`` and 960 ``trsm`` calls per iteration, whose own kernels take about 6.4 ms of its
-72 ms of kernel time, among 33,722 kernel launches in all.
+(pointer arrays, copies, the factorisation) for matrices of a few numbers each, hundreds of times
+per training iteration (`benchmarks/train_speed.py --profile` counts them).
 
 `install` registers, for the ``cuda`` platform only, lowerings of ``cholesky_p`` and
 ``triangular_solve_p`` that write the factorisation and the substitutions out element by element
@@ -18,20 +16,22 @@ with cuSOLVER's to rounding. As in JAX, a matrix that is not positive definite f
 NaN.
 
 On the CPU the same lowerings are on by default, for another reason: jaxlib's LAPACK Cholesky
-(``lapack_spotrf_ffi``, jaxlib 0.10.2) splits a large batch over XLA's intra-op thread pool
-(``ParallelBatchMap``) and waits for the pieces from inside that pool. When XLA runs two such
-factorisations at once on a 2-thread pool (a 2-core machine), both threads wait and the process
-hangs. Seen on a 2-core Intel Xeon (2026-12-15): ``python benchmarks/learning.py cheetah-run
---depths 2 --branching 8,2,2 --seeds 5 --preset cpu`` (64 envs x 5 seeds x 16 leaves per level)
-hung in its first training call in all three tries, one of them with
-``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false``: both ``tf_XLAEigen`` threads were in
-``CholeskyFactorization`` -> ``ParallelBatchMap`` -> ``BlockingCounter::Wait``. With these
-lowerings the same run got through that call, and a full 123k-step run of it finished (54 min).
-Without a LAPACK call there is nothing to wait on.
+(``lapack_spotrf_ffi``) splits a large batch over XLA's intra-op thread pool (``ParallelBatchMap``)
+and waits for the pieces from inside that pool. When XLA runs two such factorisations at once on a
+2-thread pool (a 2-core machine), both threads wait and the process hangs (e.g. a depth-2 tree of
+cheetah-run with 5 seeds of the CPU preset: both ``tf_XLAEigen`` threads in
+``CholeskyFactorization`` -> ``ParallelBatchMap`` -> ``BlockingCounter::Wait``). Without a LAPACK
+call there is nothing to wait on.
 
-`tasks.base` calls `install_from_env` on import: ``cpu`` unless ``STMAX_SMALL_LINALG=0``, and
-``cuda`` too when ``STMAX_SMALL_LINALG=1`` (off by default there until its GPU speed-up is
-measured).
+Nothing is installed on import. `install_from_env` is called explicitly where MJX physics is
+compiled: the ``stmax`` command (`stmax_mjx.cli.main`), `stmax_mjx.train.Trainer`,
+`stmax_mjx.evaluate.load_policy`, the gymnasium environments (`tasks.gym`), the benchmarks and the
+tests (tests/conftest.py). It installs ``cpu`` unless ``STMAX_SMALL_LINALG=0``, and ``cuda`` too
+when ``STMAX_SMALL_LINALG=1`` (off by default there: its GPU speed-up is not measured). Code that
+compiles task steps itself calls it first:
+
+    from tasks import small_linalg
+    small_linalg.install_from_env()
 """
 
 from __future__ import annotations

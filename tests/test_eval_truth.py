@@ -1,15 +1,16 @@
 """`PPO.evaluate` (the train-time evaluation behind every learning curve) against a Python loop.
 
-The loop steps the same episodes one decision at a time through the public act functions
-(`PPO.act` at depth 0, `PPO.act_tree` at depth > 0) and the task's ``step``, from the same reset
-states and with the same per-step keys, and sums the rewards of each episode up to its end:
+The loop steps the same episodes one decision at a time through the policy's public ``act``
+(`stmax_mjx.policies`; the proposal's mean for the tree's ``proposal`` mode) and the task's
+``step``, from the same reset states and with the same per-step keys, and sums the rewards of each
+episode up to its end:
 
     k_reset, k_act = split(key)
-    starts = vmap(reset)(split(k_reset, N)), once for the ``mean`` and once for the ``sample`` half
-    decision t, key k_t = split(k_act, episode_length)[t]: the act function on all 2N states with
-    k_t, in mode ``mean`` for the first N and ``sample`` for the others
+    starts = vmap(reset)(split(k_reset, N)), once per train-time evaluation mode
+    decision t, key k_t = split(k_act, episode_length)[t]: the act function on all M N states with
+    k_t, in the first mode for the first N, the second for the next N, ...
 
-(the arrangement `PPO.evaluate` documents: both modes side by side, one scan). The task is a probe
+(the arrangement `PPO.evaluate` documents: every mode side by side, one scan). The task is a probe
 without physics whose reward depends on every action and whose episodes end at different steps,
 so that the returns tell wrong actions, a wrong mode or rewards counted after an episode's end
 apart, and the functions compile in seconds.
@@ -92,26 +93,30 @@ def _train_states(ppo: PPO):
 
 def _loop_returns(ppo: PPO, params, stats: RunningStats, key: jax.Array
                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Returns and lengths (2N,) of the ``mean`` then ``sample`` episodes, one decision at a time."""
-    task = ppo.task
-    if ppo.depth:
-        def act(mode):
-            return jax.jit(lambda s, k: ppo.act_tree(params, stats, s, k, mode)[0])
-    else:
-        def act(mode):
-            return jax.jit(lambda s, k: ppo.act(params, stats.normalize(s.obs), k, mode)[0])
-    act_mean, act_sample = act("mean"), act("sample")
+    """Returns and lengths (M N,) of the episodes of each of the policy's train-time evaluation modes
+    in turn (``mean``, ``sample`` and, for the tree, ``proposal``: the proposal's mean alone), one
+    decision at a time through the policy's public `act`."""
+    task, policy = ppo.task, ppo.policy
+    modes = policy.train_eval_modes
+
+    def act(mode):
+        if mode == "proposal":
+            return jax.jit(lambda s, k: policy.sample_proposal(params, stats.normalize(s.obs), k,
+                                                               mean=True)[0])
+        return jax.jit(lambda s, k: policy.act(params, stats, s.obs, s, k, mode).action)
+
+    acts = [act(m) for m in modes]
     step = jax.jit(jax.vmap(task.step))
     k_reset, k_act = jax.random.split(key)
     starts = jax.vmap(task.reset)(jax.random.split(k_reset, N))
-    states = jax.tree.map(lambda x: jnp.concatenate([x, x]), starts)
-    returns, lengths = np.zeros(2 * N), np.zeros(2 * N, int)
-    alive = np.ones(2 * N, bool)
+    M = len(modes)
+    states = jax.tree.map(lambda x: jnp.concatenate([x] * M), starts)
+    returns, lengths = np.zeros(M * N), np.zeros(M * N, int)
+    alive = np.ones(M * N, bool)
     for k in jax.random.split(k_act, task.episode_length):
-        action = np.concatenate([np.asarray(act_mean(states, k))[:N],
-                                 np.asarray(act_sample(states, k))[N:]])
+        action = np.concatenate([np.asarray(a(states, k))[i * N:(i + 1) * N] for i, a in enumerate(acts)])
         states = step(states, jnp.asarray(action))
-        for i in range(2 * N):
+        for i in range(M * N):
             if alive[i]:
                 returns[i] += float(states.reward[i])
                 lengths[i] += 1
@@ -125,7 +130,7 @@ def test_evaluate_matches_a_python_loop_over_decisions(tree):
     ts = _train_states(ppo)
     keys = jax.random.split(jax.random.key(11), SEEDS)
     out = jax.device_get(jax.jit(jax.vmap(ppo.evaluate))(ts, keys))
-    assert set(out) == {"mean", "sample"}
+    assert list(out) == list(ppo.policy.train_eval_modes)
     for s in range(SEEDS):
         params = jax.tree.map(lambda x, s=s: x[s], ts.params)
         stats = jax.tree.map(lambda x, s=s: x[s], ts.obs_stats)
@@ -136,5 +141,6 @@ def test_evaluate_matches_a_python_loop_over_decisions(tree):
         assert (lengths == ppo.task.episode_length).any(), "no episode reached the time limit"
         np.testing.assert_allclose(out["mean"][s], want[:N], rtol=1e-5, atol=1e-5,
                                    err_msg=f"{tree}: mode mean, seed {s}")
-        np.testing.assert_allclose(out["sample"][s], want[N:], rtol=1e-5, atol=1e-5,
-                                   err_msg=f"{tree}: mode sample, seed {s}")
+        for i, mode in enumerate(ppo.policy.train_eval_modes):
+            np.testing.assert_allclose(out[mode][s], want[i * N:(i + 1) * N], rtol=1e-5, atol=1e-5,
+                                       err_msg=f"{tree}: mode {mode}, seed {s}")

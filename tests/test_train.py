@@ -168,8 +168,8 @@ def test_iterations_per_call_logs_the_same_run(full_run, tmp_path):
 def test_logged_speeds_hold_when_dispatch_blocks(tmp_path, monkeypatch):
     """On a GPU, dispatching a call can block until it is nearly done. Simulated here by a
     dispatch that blocks for 0.2 s: every call then takes about 0.2 s, and the logged speeds must
-    say so. (With the host one call behind, the call before each evaluation came out at ~30x its
-    real speed in a GPU run of 2026-12-15.)"""
+    say so (a host running one call behind would time the call before each evaluation by the
+    evaluation's dispatch)."""
     run_iteration = train.Trainer.run_iteration
 
     def blocking(self, ts):
