@@ -1,0 +1,125 @@
+"""Run a plan of learning benchmarks side by side on one device, within a deadline, resumably.
+
+    python benchmarks/gpu_plan.py estimators --runs benchmarks/results/gpu/plan-estimators \\
+        --pack $OUT/plan.tar.gz --deadline 540 --parallel 6
+
+A plan is a named list of jobs (`PLANS`), each one `benchmarks/learning.py` command with its own
+output folder ``RUNS/<job>``. Up to ``--parallel`` jobs run at once (they share the device: small
+runs leave it mostly idle one at a time); at ``--deadline`` seconds the jobs still running are
+interrupted. Every job folder then gets ``learning.py --report`` (its table and ``learning.json``,
+cut runs included), and ``--pack`` writes ``RUNS`` into one ``.tar.gz`` (a device returns few
+files). Running the plan again with the unpacked folder in place goes on where it stopped:
+`learning.py` reuses complete runs and resumes cut ones from their last checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import tarfile
+import time
+
+HERE = pathlib.Path(__file__).resolve().parent
+CART = ["cartpole-swingup", "--preset", "cpu", "--seeds", "5", "--steps", "150000"]
+PEND = ["pendulum-swingup", "--preset", "cpu", "--seeds", "5", "--steps", "600000"]
+
+# name -> [(job, learning.py arguments)], in priority order.
+PLANS: dict[str, list[tuple[str, list[str]]]] = {
+    "estimators": [
+        ("cartpole-snis", [*CART, "--depths", "0,1,2", "--branching", "8,2", "--set", "eval.every=20"]),
+        ("cartpole-exact", [*CART, "--depths", "1,2", "--branching", "8,2",
+                            "--set", "eval.every=20", "tree.estimator=exact"]),
+        ("pendulum-snis", [*PEND, "--depths", "0,1,2", "--branching", "8,2", "--set", "eval.every=40"]),
+        ("pendulum-exact", [*PEND, "--depths", "1,2", "--branching", "8,2",
+                            "--set", "eval.every=40", "tree.estimator=exact"]),
+        ("cartpole-paper", [*CART, "--depths", "2", "--branching", "8,2", "--tag", "paper",
+                            "--set", "eval.every=20", "tree.leaf=learned", "tree.behaviour=uniform"]),
+        ("cartpole-beta0", [*CART, "--depths", "1", "--branching", "8", "--tag", "beta0",
+                            "--set", "eval.every=20", "tree.learn_beta=false", "tree.beta_init=0.001"]),
+    ],
+    "smoke": [  # a few seconds on a CPU: checks the plan machinery
+        ("tiny", ["pendulum-swingup", "--preset", "cpu", "--seeds", "1", "--steps", "2048",
+                  "--depths", "0", "--set", "eval.every=0", "network.policy_hidden=[8]",
+                  "network.value_hidden=[8]"]),
+    ],
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("plan", choices=sorted(PLANS))
+    p.add_argument("--runs", required=True, help="folder of the job folders (kept, resumable)")
+    p.add_argument("--pack", help="write the runs folder to this .tar.gz at the end")
+    p.add_argument("--deadline", type=float, default=540.0, help="seconds before running jobs stop")
+    p.add_argument("--parallel", type=int, default=4, help="jobs at once")
+    p.add_argument("--only", default="", help="comma-separated job names (default: all)")
+    args = p.parse_args(argv)
+    jobs = PLANS[args.plan]
+    if args.only:
+        wanted = args.only.split(",")
+        unknown = sorted(set(wanted) - {j for j, _ in jobs})
+        if unknown:
+            names = ", ".join(j for j, _ in jobs)
+            p.error(f"--only: no job {unknown[0]!r} in plan {args.plan}; jobs: {names}")
+        jobs = [j for j in jobs if j[0] in wanted]
+    if args.parallel < 1:
+        p.error(f"--parallel {args.parallel}: must be >= 1")
+    runs = pathlib.Path(args.runs)
+    runs.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}  # jobs share the device memory
+    t0 = time.monotonic()
+    pending, running, status = list(jobs), {}, {}
+    while pending or running:
+        while pending and len(running) < args.parallel:
+            name, largs = pending.pop(0)
+            log = open(runs / f"{name}.log", "a")  # noqa: SIM115 (closed when the job ends)
+            cmd = [sys.executable, str(HERE / "learning.py"), *largs, "--out", str(runs / name)]
+            log.write(f"$ {' '.join(cmd)}\n")
+            log.flush()
+            running[name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log)
+            print(f"[plan] started {name}", flush=True)
+        time.sleep(2)
+        for name, (proc, log) in list(running.items()):
+            if proc.poll() is not None:
+                status[name] = "complete" if proc.returncode == 0 else f"exit {proc.returncode}"
+                log.close()
+                del running[name]
+                print(f"[plan] {name}: {status[name]} at {time.monotonic() - t0:.0f} s", flush=True)
+        if time.monotonic() - t0 > args.deadline:
+            for name, (proc, log) in running.items():
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(30)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+                log.close()
+                status[name] = "cut at the deadline"
+                print(f"[plan] {name}: {status[name]}", flush=True)
+            running.clear()
+            for name, _ in pending:
+                status[name] = "not started"
+            pending.clear()
+    for name, _ in jobs:
+        folder = runs / name
+        if folder.is_dir() and any((d / "config.yaml").is_file() for d in folder.iterdir()):
+            with open(runs / f"{name}.log", "a") as log:
+                subprocess.run([sys.executable, str(HERE / "learning.py"), "--report", "--out", str(folder)],
+                               stdout=log, stderr=subprocess.STDOUT, env=env)
+    (runs / "plan.json").write_text(json.dumps({"plan": args.plan, "status": status,
+                                                "seconds": time.monotonic() - t0}, indent=2))
+    if args.pack:
+        with tarfile.open(args.pack, "w:gz") as tar:
+            tar.add(runs, arcname=runs.name)
+    for name, _ in jobs:
+        print(f"{name}: {status.get(name, '?')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
