@@ -5,7 +5,7 @@ A run directory holds:
 
     config.yaml       the resolved config
     metrics.jsonl     one JSON line per iteration ({"kind": "train", ...}) and per evaluation
-                      ({"kind": "eval", "mode": "mean"|"sample", ...})
+                      ({"kind": "eval", "mode": "mean"|"sample"|"proposal", ...})
     metrics.csv       the train lines as CSV;  eval.csv  the eval lines as CSV
     checkpoints/      ckpt_<iteration>.msgpack (see `stmax_mjx.checkpoint`)
     summary.json      written at the end: final evaluation, env steps, wall time, speed
@@ -110,11 +110,11 @@ class Trainer:
         return f.result()(ts) if f is not None else self.iteration(ts)
 
     def evaluate(self, ts: TrainState, keys: jax.Array) -> dict[str, np.ndarray]:
-        """``{mode: returns (seeds, eval.num_envs)}`` for the modes ``mean`` and ``sample``;
+        """``{mode: returns (seeds, eval.num_envs)}`` for the policy's ``train_eval_modes``;
         ``keys``: one per seed, `eval_keys` of the run's config."""
         f = self._compiled.get("evaluate")
         out = f.result()(ts, keys) if f is not None else self._evaluate(ts, keys)
-        return {m: np.asarray(v) for m, v in out.items()}
+        return {m: np.asarray(out[m]) for m in self.ppo.policy.train_eval_modes}
 
     @classmethod
     def for_config(cls, cfg: config.Config) -> Trainer:

@@ -130,13 +130,13 @@ def test_evaluate_matches_a_python_loop_over_decisions(tree):
     ts = _train_states(ppo)
     keys = jax.random.split(jax.random.key(11), SEEDS)
     out = jax.device_get(jax.jit(jax.vmap(ppo.evaluate))(ts, keys))
-    assert list(out) == list(ppo.policy.train_eval_modes)
+    assert sorted(out) == sorted(ppo.policy.train_eval_modes)
     for s in range(SEEDS):
         params = jax.tree.map(lambda x, s=s: x[s], ts.params)
         stats = jax.tree.map(lambda x, s=s: x[s], ts.obs_stats)
         want, lengths = _loop_returns(ppo, params, stats, keys[s])
         # the check can tell the modes and the episode ends apart
-        assert np.abs(want[:N] - want[N:]).max() > 0.1, "mean and sample returns coincide"
+        assert np.abs(want[:N] - want[N:2 * N]).max() > 0.1, "mean and sample returns coincide"
         assert lengths.min() < ppo.task.episode_length - 1, "no episode terminated early"
         assert (lengths == ppo.task.episode_length).any(), "no episode reached the time limit"
         np.testing.assert_allclose(out["mean"][s], want[:N], rtol=1e-5, atol=1e-5,

@@ -136,7 +136,7 @@ def test_tree_policy_resume_reproduces_uninterrupted_run(tree_compiles, tmp_path
     train.train(cfg, out, progress=False, resume=True)
     assert [r["iteration"] for r in _train_rows(out)] == [1, 2, 3, 4]
     assert [(r["iteration"], r["mode"]) for r in train.read_metrics(out) if r["kind"] == "eval"] == [
-        (2, "mean"), (2, "sample"), (4, "mean"), (4, "sample")]
+        (i, m) for i in (2, 4) for m in ("mean", "sample", "proposal")]
     assert_same_run(tmp_path / "full", out)
 
 
