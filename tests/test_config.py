@@ -129,3 +129,15 @@ def test_tree_config_checks():
                                                    "tree.max_width=4"], preset="none")
     with pytest.raises(ConfigError, match=r"tree\.variant: 'F' is not one of"):
         config.load("cartpole-swingup", overrides=["tree.variant=F"], preset="none")
+    for overrides, message in [
+        (["tree.estimator=mc"], r"tree\.estimator: 'mc' is not one of \['snis', 'exact'\]"),
+        (["tree.depth=1", "tree.estimator=exact", "tree.mean_candidate=true"],
+         r"tree\.estimator: exact needs every root candidate sampled"),
+        (["tree.depth=1", "ppo.gamma=0"], r"ppo\.gamma: must be > 0 with a tree"),
+        (["tree.depth=1", "tree.branching=[4,0]"], r"tree\.branching: 2 widths for depth 1"),
+        (["tree.depth=2", "tree.branching=[4,0]"], r"tree\.branching: must be positive widths"),
+        (["tree.depth=1", "tree.gaussian_sigma=0"], r"tree\.gaussian_sigma: must be > 0"),
+        (["tree.depth=1", "tree.max_width=-1"], r"tree\.max_width: must be >= 0"),
+    ]:
+        with pytest.raises(ConfigError, match=message):
+            config.load("cartpole-swingup", overrides=overrides, preset="none")

@@ -7,9 +7,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stmax_mjx import config, networks
+from stmax_mjx import config, networks, policies
 from stmax_mjx.normalize import RunningStats
 from stmax_mjx.ppo import PPO, gae
+from stmax_mjx.ppo import loss as ppo_loss
 from tests.probes import Bandit, ConstantReward
 
 
@@ -99,3 +100,39 @@ def test_policy_mean_converges_to_best_bandit_action():
     mean, _ = ppo.policy.proposal(ts.params, obs)
     action = networks.squash(mean, task.action_low, task.action_high)
     np.testing.assert_allclose(np.asarray(action), task.best, atol=0.05)
+
+
+class _PartsPolicy(policies.GaussianPolicy):
+    """A policy whose log-probability parts are parameters (B, P) and whose value is 0: the loss
+    alone is under test."""
+
+    def terms(self, params, obs, record):
+        return policies.Terms(log_prob=params["lp"], entropy=jnp.zeros(()), bonus=jnp.zeros(()),
+                              metrics={})
+
+    def value(self, params, obs):
+        return jnp.zeros(obs.shape[:-1])
+
+
+def test_loss_clips_each_log_probability_part_on_its_own():
+    """`ppo.loss` called alone on a hand-made minibatch of 2-part log-probabilities: each part's
+    surrogate is ``min(rho A, clip(rho) A)`` (closed form), so the part whose ratio is past the clip
+    range in the advantage's direction gets no gradient and the other gets ``-rho A / B``."""
+    cfg = _probe_config(normalize_advantages=False, clip_eps=0.2).ppo
+    policy = _PartsPolicy(config.from_dict({}), Bandit())
+    old = jnp.zeros((2, 2))
+    lp = jnp.log(jnp.array([[1.5, 1.0], [0.9, 0.5]]))  # ratios: (1.5, 1.0) and (0.9, 0.5)
+    adv = jnp.array([2.0, -1.0])
+    mb = {"obs": jnp.zeros((2, 2)), "record": {}, "log_prob": old, "advantage": adv,
+          "target": jnp.zeros(2)}
+    (total, metrics), grads = jax.value_and_grad(ppo_loss, argnums=1, has_aux=True)(
+        policy, {"lp": lp}, mb, cfg)
+    # sample 0 (A > 0): part 1 clipped at 1.2, part 2 at ratio 1; sample 1 (A < 0): part 1 at 0.9
+    # (inside), part 2 clipped at 0.8 (min picks the clipped, larger -A term).
+    want = -np.mean([1.2 * 2 + 1.0 * 2, 0.9 * -1 + 0.8 * -1])
+    np.testing.assert_allclose(float(metrics["pg_loss"]), want, rtol=1e-6)
+    np.testing.assert_allclose(float(total), want, rtol=1e-6)
+    np.testing.assert_allclose(grads["lp"], [[0.0, -1.0 * 2 / 2], [-0.9 * -1 / 2, 0.0]], atol=1e-6)
+    whole = np.array([1.5, 0.45])  # the product of each sample's ratios
+    np.testing.assert_allclose(float(metrics["approx_kl"]), np.mean(whole - 1 - np.log(whole)), rtol=1e-5)
+    np.testing.assert_allclose(float(metrics["clip_frac"]), np.mean(np.abs(whole - 1) > 0.2))
