@@ -83,7 +83,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from stmax_mjx import evaluate
 
     evaluate.check_episodes(args.episodes)
-    policy = evaluate.load_policy(args.run_dir, args.checkpoint, args.seed_index)
+    policy = evaluate.load_policy(args.run_dir, args.checkpoint, args.seed_index,
+                                  tree_free=args.policy == "proposal")
     result = evaluate.evaluate(policy, args.episodes, args.mode, args.seed, args.backend)
     print(json.dumps(result, indent=2) if args.json else evaluate.format_result(result))
     return 0
@@ -96,7 +97,8 @@ def _cmd_record(args: argparse.Namespace) -> int:
 
     record.check_settings(args.episodes, args.width, args.height, args.fps, args.max_steps)
     record.check_out(pathlib.Path(args.out), args.force)
-    policy = evaluate.load_policy(args.run_dir, args.checkpoint, args.seed_index)
+    policy = evaluate.load_policy(args.run_dir, args.checkpoint, args.seed_index,
+                                  tree_free=args.policy == "proposal")
     summary = record.record(policy, args.out, episodes=args.episodes, mode=args.mode,
                             camera=args.camera, width=args.width, height=args.height, fps=args.fps,
                             max_steps=args.max_steps, seed=args.seed, force=args.force,
@@ -138,6 +140,10 @@ def _add_policy_args(p: argparse.ArgumentParser) -> None:
                    help="sample: the stochastic policy; mean: the squashed Gaussian mean; argmax: "
                         "SoftTreeMax's most likely candidate (= mean for depth-0 policies)")
     p.add_argument("--seed", type=int, default=0, help="seed of the episodes' randomness")
+    p.add_argument("--policy", choices=["run", "proposal"], default="run",
+                   help="run: the run's own policy (the tree at depth > 0); proposal: the proposal "
+                        "alone, its mean or samples by --mode: no tree and no simulator call beyond "
+                        "the environment's own step (a tree-free controller)")
 
 
 
@@ -171,7 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=16, metavar="N", help="episodes (default 16)")
     p.add_argument("--backend", choices=["mjx", "dm_control"], default="mjx",
                    help="mjx: all episodes at once on MJX; dm_control: dm-control's own environment "
-                        "(C MuJoCo), one step at a time")
+                        "(C MuJoCo), one step at a time (a tree policy then expands its tree on MJX "
+                        "from dm-control's state, mirrored at every step; --policy proposal needs "
+                        "no MJX state)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=_cmd_eval)
 

@@ -67,6 +67,8 @@ class Policy:
       iteration, env_steps: training progress of the checkpoint (``env_steps`` per seed).
       seed_index: which of the run's vmapped seeds.
       meta: the checkpoint's metadata.
+      tree_free: act with the proposal alone (its mean or samples, no tree, no simulator call
+        beyond the environment's own step), whatever the run's depth.
     """
 
     cfg: Config
@@ -78,6 +80,7 @@ class Policy:
     env_steps: int | None
     seed_index: int
     meta: dict[str, Any]
+    tree_free: bool = False
 
     @property
     def depth(self) -> int:
@@ -85,8 +88,9 @@ class Policy:
 
     @property
     def model(self) -> policies.BasePolicy:
-        """The run's policy (`stmax_mjx.policies`), built from its config."""
-        return _model(self.cfg)
+        """The policy that acts (`stmax_mjx.policies`): the run's, or with ``tree_free`` the
+        Gaussian proposal alone (its parameters are the run's actor)."""
+        return _model(self.cfg, self.tree_free)
 
     @property
     def needs_state(self) -> bool:
@@ -103,8 +107,9 @@ class Policy:
             raise EvalError(f"--mode {mode!r}: expected one of {', '.join(MODES)}")
         if mode not in self.model.modes:
             ran = self.model.deterministic_mode
-            return ran, (f"mode {mode} is SoftTreeMax's (most likely candidate); this is a depth-0 "
-                         f"Gaussian policy, whose most likely action is its mean: ran mode {ran}")
+            what = "the proposal alone" if self.tree_free and self.depth else "a depth-0 policy"
+            return ran, (f"mode {mode} is SoftTreeMax's (most likely candidate); this is {what}, a "
+                         f"Gaussian, whose most likely action is its mean: ran mode {ran}")
         return mode, None
 
     def act_fn(self, mode: str) -> ActFn:
@@ -133,19 +138,22 @@ class Policy:
     def describe(self) -> dict[str, Any]:
         return {"task": self.task.name, "run_dir": str(self.run_dir),
                 "checkpoint": str(self.checkpoint), "iteration": self.iteration,
-                "env_steps": self.env_steps, "seed_index": self.seed_index, **self.model.describe()}
+                "env_steps": self.env_steps, "seed_index": self.seed_index, **self.model.describe(),
+                "depth": self.depth, "tree_free": self.tree_free}
 
 
-def _model(cfg: Config) -> policies.BasePolicy:
-    key = (cfg, "policy")
+def _model(cfg: Config, tree_free: bool = False) -> policies.BasePolicy:
+    key = (cfg, "policy", tree_free)
     if key not in _COMPILED:
-        _COMPILED[key] = policies.make(cfg, tasks.load(cfg.task))
+        task = tasks.load(cfg.task)
+        _COMPILED[key] = policies.GaussianPolicy(cfg, task) if tree_free else policies.make(cfg, task)
     return _COMPILED[key]
 
 
 def load_policy(run_dir: pathlib.Path | str, checkpoint: int | None = None,
-                seed_index: int = 0) -> Policy:
-    """The policy of ``seed_index`` in the checkpoint of iteration ``checkpoint`` (default: the newest)."""
+                seed_index: int = 0, tree_free: bool = False) -> Policy:
+    """The policy of ``seed_index`` in the checkpoint of iteration ``checkpoint`` (default: the
+    newest); ``tree_free``: its proposal alone (`Policy.tree_free`)."""
     small_linalg.install_from_env()  # before anything is lowered (see tasks/small_linalg.py)
     run_dir = pathlib.Path(run_dir)
     if not run_dir.exists():
@@ -169,7 +177,7 @@ def load_policy(run_dir: pathlib.Path | str, checkpoint: int | None = None,
     one = jax.tree.map(lambda x: x[seed_index], {"net": ts.params, "obs_stats": ts.obs_stats})
     return Policy(cfg=cfg, task=tasks.load(cfg.task), params=one, run_dir=run_dir, checkpoint=path,
                   iteration=int(meta["iteration"]), env_steps=meta.get("env_steps"),
-                  seed_index=seed_index, meta=meta)
+                  seed_index=seed_index, meta=meta, tree_free=tree_free)
 
 
 def check_episodes(episodes: int) -> None:
@@ -198,7 +206,7 @@ def rollout_fn(policy: Policy, mode: str, num_steps: int, collect: bool) -> Call
     task's ``aux`` of each episode, and the policy's extras. Compiled once per (config, mode, T).
     """
     mode, _ = policy.resolve_mode(mode)
-    key = (policy.cfg, "rollout", mode, num_steps, collect)
+    key = (policy.cfg, policy.tree_free, "rollout", mode, num_steps, collect)
     if key in _COMPILED:
         return _COMPILED[key]
     task, act = policy.task, policy.act_fn(mode)
@@ -268,7 +276,7 @@ def evaluate_mjx(policy: Policy, episodes: int = 16, mode: str = "mean", seed: i
 def dm_control_act_fn(policy: Policy, mode: str) -> Callable:
     """Jitted ``(params, obs, key, step, state) -> (action, extras)`` for one observation."""
     mode, _ = policy.resolve_mode(mode)
-    key = (policy.cfg, "dm_control_act", mode)
+    key = (policy.cfg, policy.tree_free, "dm_control_act", mode)
     if key not in _COMPILED:
         act = policy.act_fn(mode)
 
@@ -337,7 +345,8 @@ def evaluate(policy: Policy, episodes: int = 16, mode: str = "mean", seed: int =
 
 def format_result(r: dict[str, Any]) -> str:
     """Human-readable lines of an `evaluate` result."""
-    lines = [f"{r['task']} depth={r['depth']} checkpoint {r['iteration']} "
+    alone = ", the proposal alone (tree-free)" if r.get("tree_free") and r["depth"] else ""
+    lines = [f"{r['task']} depth={r['depth']}{alone} checkpoint {r['iteration']} "
              f"({r['env_steps']} env steps) seed {r['seed_index']}, backend {r['backend']}, "
              f"mode {r['mode']}, {r['episodes']} episode(s) of up to {r['episode_length']} steps"]
     if r.get("note"):
