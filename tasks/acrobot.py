@@ -1,4 +1,5 @@
-"""Acrobot (dm-control ``suite/acrobot.py``): swing up and balance a two-link arm, smooth reward."""
+"""Acrobot (dm-control ``suite/acrobot.py``): swing up and balance a two-link arm, smooth or sparse
+reward."""
 
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ class Swingup(Task):
     time_limit = 10.0
     model_edits: ClassVar[tuple[ModelEdit, ...]] = (disable_energy(),)
     divergence_tolerance = 2e-6  # measured 6.7e-07
+    sparse: ClassVar[bool] = False  # sparse: 1 inside the target, else 0 (tolerance margin 0)
 
     # Model indices, looked up on first use (Task.__init__ already traces get_observation).
     @functools.cached_property
@@ -51,4 +53,10 @@ class Swingup(Task):
     def get_reward(self, data: mjx.Data, aux: dict[str, jax.Array]) -> jax.Array:
         ids = self._ids
         to_target = jnp.linalg.norm(data.site_xpos[ids["target"]] - data.site_xpos[ids["tip"]])
-        return rewards.tolerance(to_target, bounds=(0, ids["target_radius"]), margin=1)
+        return rewards.tolerance(to_target, bounds=(0, ids["target_radius"]),
+                                 margin=0 if self.sparse else 1)
+
+
+class SwingupSparse(Swingup):
+    task = "swingup_sparse"
+    sparse = True

@@ -1,4 +1,4 @@
-"""Cartpole (dm-control ``suite/cartpole.py``): balance and swing-up, smooth rewards."""
+"""Cartpole (dm-control ``suite/cartpole.py``): balance and swing-up, smooth and sparse rewards."""
 
 from __future__ import annotations
 
@@ -20,6 +20,9 @@ class _Cartpole(Task):
     # The only constraint is the slider's joint limit: Newton converges in one iteration there.
     model_edits: ClassVar[tuple[ModelEdit, ...]] = (disable_energy(), solver_iterations(2, 4))
     swing_up: ClassVar[bool]
+    sparse: ClassVar[bool] = False
+    _CART_RANGE = (-0.25, 0.25)           # sparse reward: cart within these bounds
+    _ANGLE_COSINE_RANGE = (0.995, 1.0)    # and the pole's cosine within these
 
     def initialize_episode(self, key: jax.Array) -> tuple[mjx.Data, dict[str, jax.Array]]:
         nv = self.mj_model.nv
@@ -46,6 +49,10 @@ class _Cartpole(Task):
 
     def get_reward(self, data: mjx.Data, aux: dict[str, jax.Array]) -> jax.Array:
         cart_position = data.qpos[0]
+        if self.sparse:
+            cart_in_bounds = rewards.tolerance(cart_position, self._CART_RANGE)
+            angle_in_bounds = rewards.tolerance(data.xmat[2:, 2, 2], self._ANGLE_COSINE_RANGE).prod()
+            return cart_in_bounds * angle_in_bounds
         upright = (data.xmat[2:, 2, 2] + 1) / 2
         centered = (1 + rewards.tolerance(cart_position, margin=2)) / 2
         small_control = rewards.tolerance(
@@ -64,3 +71,15 @@ class Balance(_Cartpole):
 class Swingup(_Cartpole):
     task = "swingup"
     swing_up = True
+
+
+class BalanceSparse(_Cartpole):
+    task = "balance_sparse"
+    swing_up = False
+    sparse = True
+
+
+class SwingupSparse(_Cartpole):
+    task = "swingup_sparse"
+    swing_up = True
+    sparse = True

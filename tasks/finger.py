@@ -22,6 +22,7 @@ from tasks.base import (
 
 _SPIN_VELOCITY = 15.0  # spinning faster than this (rad/s, clockwise) is rewarded
 _EASY_TARGET_SIZE = 0.07
+_HARD_TARGET_SIZE = 0.03
 # The only geoms that can ever touch: the fingertip and the spinner's capsules (see `_contacts`).
 _COLLIDING_GEOMS = ("fingertip", "cap1", "cap2")
 
@@ -194,3 +195,12 @@ class TurnEasy(_Turn):
         _turn_settings(_EASY_TARGET_SIZE), _contacts(), solver_iterations(10, 10)
     )
     divergence_tolerance = 9e-7  # measured 3.2e-7
+
+
+class TurnHard(_Turn):
+    task = "turn_hard"
+    target_radius = _HARD_TARGET_SIZE
+    model_edits: ClassVar[tuple[ModelEdit, ...]] = (
+        _turn_settings(_HARD_TARGET_SIZE), _contacts(), solver_iterations(10, 10)
+    )
+    divergence_tolerance = 9e-7  # measured 3.2e-7 (the physics of turn_easy)

@@ -11,17 +11,22 @@ from dm_control.rl.control import flatten_observation
 import tasks
 
 N_RESETS = 512
+# swimmer's to_target mixes a close (probability 0.2, box 0.3) and a far (box 2) target, seen from
+# the rotated head: at 512 resets its interquartile range differs by up to 1.6x between two
+# dm-control seeds; at 4096, by at most 1.06x.
+N_RESETS_BY_DOMAIN = {"swimmer": 4096}
 
 
 @pytest.mark.parametrize("name", tasks.names())
 def test_initial_state_distribution(name):
     task = tasks.load(name)
+    n_resets = N_RESETS_BY_DOMAIN.get(task.domain, N_RESETS)
     env = task.dm_control_env(seed=2)
-    dm = np.stack([flatten_observation(env.reset().observation)["observations"] for _ in range(N_RESETS)])
-    keys = jax.random.split(jax.random.key(3), N_RESETS)
+    dm = np.stack([flatten_observation(env.reset().observation)["observations"] for _ in range(n_resets)])
+    keys = jax.random.split(jax.random.key(3), n_resets)
     ours = np.asarray(jax.jit(jax.vmap(task.reset))(keys).obs, np.float64)
     assert ours.shape == dm.shape
-    se = np.sqrt((dm.var(0) + ours.var(0)) / N_RESETS)
+    se = np.sqrt((dm.var(0) + ours.var(0)) / n_resets)
     np.testing.assert_array_less(np.abs(ours.mean(0) - dm.mean(0)), 5 * se + 1e-4,
                                  err_msg=f"{name}: mean of the initial observation")
     # Spread: interquartile ranges (robust to the heavy tails of e.g. contact forces at reset).
