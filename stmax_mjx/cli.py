@@ -35,11 +35,12 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
-    header = f"{'task':<20} {'obs':>4} {'act':>4} {'control dt':>10} {'substeps':>8} {'episode':>8}"
+    width = max([20] + [len(r["name"]) for r in rows])
+    header = f"{'task':<{width}} {'obs':>4} {'act':>4} {'control dt':>10} {'substeps':>8} {'episode':>8}"
     print(header)
     print("-" * len(header))
     for r in rows:
-        print(f"{r['name']:<20} {r['obs_size']:>4} {r['action_size']:>4} "
+        print(f"{r['name']:<{width}} {r['obs_size']:>4} {r['action_size']:>4} "
               f"{r['control_timestep']:>10.4g} {r['n_substeps']:>8} {r['episode_length']:>8}")
     return 0
 
