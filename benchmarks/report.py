@@ -553,7 +553,67 @@ def headline(results: pathlib.Path) -> str:
                                      "depth 2", "depth 3"], rows)) + "\n"
 
 
+GPU_EST = "gpu/estimators-h200-2026-12-16/"
+EST_ROWS = {  # task -> [(label, run folder)]
+    "cartpole-swingup": [("depth 0 (PPO)", "cartpole-snis/cartpole-swingup-depth0"),
+                         ("depth 1, K=8, snis", "cartpole-snis/cartpole-swingup-depth1"),
+                         ("depth 1, K=8, exact", "cartpole-exact/cartpole-swingup-depth1-exact"),
+                         ("depth 1, K=8, beta fixed at 0.001 (random choice)",
+                          "cartpole-beta0/cartpole-swingup-depth1-beta0"),
+                         ("depth 2, 8x2, snis", "cartpole-snis/cartpole-swingup-depth2"),
+                         ("depth 2, 8x2, exact", "cartpole-exact/cartpole-swingup-depth2-exact"),
+                         ("depth 2, 8x2, snis, leaf learned + behaviour uniform (the paper's)",
+                          "cartpole-paper/cartpole-swingup-depth2-paper")],
+    "pendulum-swingup": [("depth 0 (PPO)", "pendulum-snis/pendulum-swingup-depth0"),
+                         ("depth 1, K=8, snis", "pendulum-snis/pendulum-swingup-depth1"),
+                         ("depth 1, K=8, exact", "pendulum-exact/pendulum-swingup-depth1-exact"),
+                         ("depth 2, 8x2, snis", "pendulum-snis/pendulum-swingup-depth2"),
+                         ("depth 2, 8x2, exact", "pendulum-exact/pendulum-swingup-depth2-exact")],
+}
+
+
+def _mode_evals(run: Run, mode: str) -> list[Eval]:
+    rows = [json.loads(line) for line in (run.dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    out = []
+    for r in rows:
+        if r["kind"] == "eval" and r["mode"] == mode:
+            seeds = r["per_seed_mean"]
+            m = sum(seeds) / len(seeds)
+            s = math.sqrt(sum((x - m) ** 2 for x in seeds) / len(seeds))
+            out.append(Eval(int(r["env_steps"]), float(r["time"]), m, s, seeds))
+    return out
+
+
+def estimators_gpu(results: pathlib.Path) -> str:
+    """The tree's estimators and ablations at the CPU preset, 5 seeds: return by evaluation mode."""
+    srcs, tables = Sources(), []
+    for task, rows in EST_ROWS.items():
+        body = []
+        for label, rel in rows:
+            run = Run(results, GPU_EST + rel)
+            ref = srcs.ref(run.source, run.rel)
+            det, sto, alone = (_mode_evals(run, m) for m in ("mean", "sample", "proposal"))
+            if not det:
+                raise ReportError(f"{run.dir}: no evaluation")
+            half = min(det, key=lambda e: abs(e.env_steps - det[-1].env_steps / 2))
+            ent = [float(r["candidate_entropy"]) for r in run.trains
+                   if r.get("candidate_entropy") is not None]
+            body.append([label, ref, cell(half, run.seeds, time=False, at=True),
+                         cell(det[-1], run.seeds, time=False, at=True),
+                         cell(sto[-1] if sto else None, run.seeds, time=False),
+                         cell(alone[-1] if alone else None, run.seeds, time=False),
+                         f"{ent[-1]:.2f}" if ent else "-",
+                         str((run.summary or {}).get("task_steps_per_decision", "-"))])
+        tables.append([f"**{task}** (return, mean ± std over 5 seeds of each seed's 16 episodes)", "",
+                       *markdown_table(["run", "cmd", "`mean`, at ½ budget", "`mean`, at the end",
+                                        "`sample`, at the end", "`proposal` alone, at the end",
+                                        "candidate entropy (last iteration)", "task steps / decision"],
+                                       body)])
+    return block(srcs, *tables)
+
+
 BLOCKS: dict[str, Callable[[pathlib.Path], str]] = {
+    "estimators-gpu": estimators_gpu,
     "env-gpu": env_gpu,
     "model-edits-cpu": model_edits_cpu,
     "tree-gpu": tree_gpu,
