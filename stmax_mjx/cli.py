@@ -204,7 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="FILE.png", help="image file (default RUN_DIR/learning_curve.png "
                    "for one run, ./learning_curves.png for several, DIR/rewards.png for a recording)")
     p.add_argument("--x", choices=["steps", "time"], default="steps", help="x axis: env steps or time")
-    p.add_argument("--mode", choices=["mean", "sample"], default="mean",
+    p.add_argument("--mode", choices=["mean", "sample", "proposal"], default="mean",
                    help="which of the training-time evaluations to plot")
     p.set_defaults(func=_cmd_plot)
     return parser

@@ -129,7 +129,8 @@ def plot_runs(run_dirs: Sequence[pathlib.Path | str], out: pathlib.Path | str, x
                           label=f"{name} ({c['band']})")
         ax.fill_between(c["x"], c["low"], c["high"], color=line.get_color(), alpha=0.2, lw=0)
     ax.set_xlabel("env steps per seed" if x == "steps" else "wall-clock time (s)")
-    ax.set_ylabel(f"eval return ({'deterministic' if mode == 'mean' else 'stochastic'} policy)")
+    what = {"mean": "deterministic policy", "sample": "stochastic policy", "proposal": "proposal alone"}
+    ax.set_ylabel(f"eval return ({what.get(mode, mode)})")
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
