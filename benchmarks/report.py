@@ -257,6 +257,28 @@ class Run:
     def final(self) -> Eval | None:
         return self.evals[-1] if self.evals else None
 
+    def final_sample(self) -> Eval | None:
+        """The last evaluation of the stochastic policy (mode ``sample``), mean and std over seeds."""
+        rows = self._eval_rows("sample")
+        if not rows:
+            return None
+        r = rows[-1]
+        seeds = r.get("per_seed_mean")
+        if seeds:
+            m = sum(seeds) / len(seeds)
+            s = math.sqrt(sum((x - m) ** 2 for x in seeds) / len(seeds))
+        else:
+            m, s = float(r["return_mean"]), float(r["seed_std"])
+        return Eval(int(float(r["env_steps"])), float(r["time"]), m, s, seeds)
+
+    def _eval_rows(self, mode: str) -> list[dict]:
+        jsonl = self.dir / "metrics.jsonl"
+        if jsonl.is_file():
+            rows = [json.loads(line) for line in jsonl.read_text().splitlines() if line.strip()]
+        else:
+            rows = list(csv.DictReader((self.dir / "eval.csv").open()))
+        return [r for r in rows if r.get("kind", "eval") == "eval" and r.get("mode") == mode]
+
 
 # --------------------------------------------------------------------------------------------- tables
 
@@ -302,7 +324,8 @@ def runs_table(runs: Sequence[Run], srcs: Sources, memory: bool = True) -> list[
     """One row per run: what it cost and where it ended."""
     head = ["run", "cmd", "seeds", "tree", "task steps / decision", "decisions/s (all seeds)",
             "first call (s)", "compile (s): iteration, eval", *(["peak MiB"] if memory else []),
-            "wall-clock (s)", "env steps per seed", "final return per seed"]
+            "wall-clock (s)", "env steps per seed", "final return per seed (`mean`, deterministic)",
+            "final return (`sample`, stochastic)"]
     rows = []
     for r in runs:
         f = r.final()
@@ -313,7 +336,8 @@ def runs_table(runs: Sequence[Run], srcs: Sources, memory: bool = True) -> list[
                      f"{comp['iteration']:.0f}, {comp['evaluate']:.0f}" if comp else "-",
                      *([mib((r.summary or {}).get("peak_device_bytes"))] if memory else []),
                      num(r.wall_s()), steps(r.env_steps()) + ("" if r.complete else " (cut)"),
-                     ", ".join(f"{x:.0f}" for x in f.per_seed) if f and f.per_seed else "-"])
+                     ", ".join(f"{x:.0f}" for x in f.per_seed) if f and f.per_seed else "-",
+                     cell(r.final_sample(), r.seeds, time=False)])
     return markdown_table(head, rows)
 
 

@@ -32,9 +32,9 @@ def _run(session: pathlib.Path, name: str, tree: dict, evals: list[tuple[int, fl
     lines = [{"kind": "train", "iteration": i + 1, "env_steps": s, "time": t, "sps": sps}
              for i, (s, t, sps) in enumerate(train_rows)]
     for steps, time, seeds in evals:
-        for mode in ("mean", "sample"):  # the sample rows must not show up
+        for mode in ("mean", "sample"):  # sample rows: only in the runs table's last column
             lines.append({"kind": "eval", "env_steps": steps, "time": time, "mode": mode,
-                          "per_seed_mean": seeds if mode == "mean" else [-1.0, -1.0]})
+                          "per_seed_mean": seeds if mode == "mean" else [-1.0, -3.0]})
     (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
     if summary is not None:
         (d / "summary.json").write_text(json.dumps(summary))
@@ -61,12 +61,13 @@ def test_learning_tables_render_a_synthetic_folder(tmp_path):
     assert lines[:2] == [
         "1. `python a`: CPU, test host, JAX 0.0, 2026-01-01. Data: `cpu/s/`: a.",
         "2. `python b`: CPU, test host, JAX 0.0, 2026-01-02 03:04 UTC. Noted. Data: `cpu/s/`: b."]
-    assert "| a | 1 | 2 | - | 1 | 267 | - | - | - | 25 | 3k (cut) | 300, 500 |" in lines
-    assert "| b | 2 | 2 | C 4x3x2 | 29 | 1.23k | 3 | 2, 2 | 5 | 13 | 2k | 10, 30 |" in lines
+    # the last column: the stochastic policy's last evaluation, (-1, -3) -> -2.0 ± 1.0
+    assert "| a | 1 | 2 | - | 1 | 267 | - | - | - | 25 | 3k (cut) | 300, 500 | -2.0 ± 1.0 |" in lines
+    assert "| b | 2 | 2 | C 4x3x2 | 29 | 1.23k | 3 | 2, 2 | 5 | 13 | 2k | 10, 30 | -2.0 ± 1.0 |" in lines
     # mean ± population std over the seeds' means: (100, 200) -> 150 ± 50, (300, 500) -> 400 ± 100
     assert "| cartpole-swingup | 1k | 150.0 ± 50.0 (10 s) | 20.0 ± 10.0 (11 s) |" in lines
     assert "|  | 2k | 400.0 ± 100.0 (21 s) |  |" in lines
-    assert "-1.0" not in text
+    assert "-1.0" not in text and text.count("-2.0") == 2
 
 
 def test_speed_table_renders_a_synthetic_run_and_skips_superseded_rows(tmp_path):
