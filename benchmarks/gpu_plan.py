@@ -42,6 +42,12 @@ PLANS: dict[str, list[tuple[str, list[str]]]] = {
         ("cartpole-beta0", [*CART, "--depths", "1", "--branching", "8", "--tag", "beta0",
                             "--set", "eval.every=20", "tree.learn_beta=false", "tree.beta_init=0.001"]),
     ],
+    "estimators-gpu": [  # the GPU configs (2048 envs), depth 1 (K = 8), both estimators
+        *[(f"{task}-{est}", [task, "--preset", "gpu", "--seeds", "5", "--steps", str(n), "--depths", "1",
+                             "--branching", "8", "--set", "eval.every=10", f"tree.estimator={est}"])
+          for task, n in (("cartpole-swingup", 3_000_000), ("pendulum-swingup", 4_000_000),
+                          ("cheetah-run", 2_000_000)) for est in ("snis", "exact")],
+    ],
     "smoke": [  # a few seconds on a CPU: checks the plan machinery
         ("tiny", ["pendulum-swingup", "--preset", "cpu", "--seeds", "1", "--steps", "2048",
                   "--depths", "0", "--set", "eval.every=0", "network.policy_hidden=[8]",
