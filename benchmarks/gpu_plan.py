@@ -44,7 +44,8 @@ PLANS: dict[str, list[tuple[str, list[str]]]] = {
     ],
     "estimators-gpu": [  # the GPU configs (2048 envs), depth 1 (K = 8), both estimators
         *[(f"{task}-{est}", [task, "--preset", "gpu", "--seeds", "5", "--steps", str(n), "--depths", "1",
-                             "--branching", "8", "--set", "eval.every=10", f"tree.estimator={est}"])
+                             "--branching", "8", "--set", "eval.every=10", "train.checkpoint_every=10",
+                             f"tree.estimator={est}"])
           for task, n in (("cartpole-swingup", 3_000_000), ("pendulum-swingup", 4_000_000),
                           ("cheetah-run", 2_000_000)) for est in ("snis", "exact")],
     ],
