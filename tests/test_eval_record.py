@@ -1,11 +1,13 @@
 """`stmax eval`, `stmax record` and `stmax plot` on CPU, from one tiny run trained in the module.
 
-The rendering tests need a headless OpenGL backend (``MUJOCO_GL=egl`` with Mesa's EGL, see
-docs/evaluation.md); they are skipped, with the reason, where none can be made to work.
+The recordings are replayed in dm-control, and the MJX and dm-control evaluations compared, at the
+bottom of the module. The rendering tests need a headless OpenGL backend (``MUJOCO_GL=egl`` with
+Mesa's EGL, see docs/evaluation.md); they are skipped, with the reason, where none can be made to work.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import pathlib
@@ -17,6 +19,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from stmax_mjx import cli, config, evaluate, plot, record, train  # noqa: E402
+from tasks.base import DIVERGENCE_STEPS  # noqa: E402
 
 TINY = ["env.num_envs=8", "env.reset_pool=16", "ppo.num_steps=8", "ppo.num_epochs=2",
         "ppo.num_minibatches=2", "network.policy_hidden=[16]", "network.value_hidden=[16]",
@@ -63,10 +66,27 @@ def _one_line_error(capsys, command: str) -> str:
 
 
 @pytest.fixture(scope="module")
-def recording(run, gl, tmp_path_factory) -> pathlib.Path:
-    out = tmp_path_factory.mktemp("rec") / "cartpole"
-    assert cli.main(["record", str(run), "--out", str(out), *REC_ARGS]) == 0
-    return out
+def recorded(request, gl, tmp_path_factory):
+    """``recorded(depth, mode)``: the folder `stmax record` wrote in ``mode`` for the depth-0 run
+    (``STEPS`` steps) or the depth-1 `tree_run` (``TREE_STEPS`` steps from near upright), recorded once
+    per module."""
+    done: dict[tuple[int, str], pathlib.Path] = {}
+
+    def get(depth: int, mode: str) -> pathlib.Path:
+        if (depth, mode) not in done:
+            run_dir = request.getfixturevalue("run" if depth == 0 else "tree_run")
+            out = tmp_path_factory.mktemp("rec") / f"depth{depth}-{mode}"
+            args = REC_ARGS if depth == 0 else [*TREE_REC_ARGS, "--seed", str(_seed_starting_near_upright())]
+            assert cli.main(["record", str(run_dir), "--out", str(out), "--mode", mode, *args]) == 0
+            done[depth, mode] = out
+        return done[depth, mode]
+
+    return get
+
+
+@pytest.fixture(scope="module")
+def recording(recorded) -> pathlib.Path:
+    return recorded(0, "mean")
 
 
 def test_record_writes_video_trajectory_summary(recording):
@@ -144,14 +164,15 @@ def test_failed_recording_leaves_nothing(run, gl, tmp_path, monkeypatch):
 
 
 def test_eval_mjx_returns_each_episode(run, capsys):
-    assert cli.main(["eval", str(run), "--episodes", "3", "--json"]) == 0
+    assert cli.main(["eval", str(run), "--episodes", str(EVAL_EPISODES["mjx"]), "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
-    assert r["backend"] == "mjx" and r["mode"] == "mean" and r["episodes"] == 3
-    assert len(r["returns"]) == 3 and np.isfinite(r["returns"]).all()
-    assert r["lengths"] == [1000] * 3
+    n = EVAL_EPISODES["mjx"]  # the episodes of the agreement test below: one compile
+    assert r["backend"] == "mjx" and r["mode"] == "mean" and r["episodes"] == n
+    assert len(r["returns"]) == n and np.isfinite(r["returns"]).all()
+    assert r["lengths"] == [1000] * n
     assert r["return_min"] <= r["return_mean"] <= r["return_max"]
     # argmax of a depth-0 policy is its mean, and says so
-    assert cli.main(["eval", str(run), "--episodes", "3", "--mode", "argmax"]) == 0
+    assert cli.main(["eval", str(run), "--episodes", str(n), "--mode", "argmax"]) == 0
     text = capsys.readouterr().out
     assert "mode argmax is SoftTreeMax's" in text and "ran mode mean" in text
     assert " ".join(f"{x:.2f}" for x in r["returns"]) in text
@@ -248,7 +269,32 @@ def test_bad_input_is_a_one_line_error(case, run, tmp_path, capsys):
 # -- SoftTreeMax ------------------------------------------------------------------------------------
 
 TREE = ["tree.depth=1", "tree.branching=[4]", "train.total_env_steps=64"]
-TREE_STEPS = 6
+TREE_STEPS = 3 * DIVERGENCE_STEPS
+TREE_REC_ARGS = ["--max-steps", str(TREE_STEPS), "--width", str(W), "--height", str(H), "--no-progress"]
+
+
+@functools.cache
+def _seed_starting_near_upright(low_deg: float = 1.5, high_deg: float = 4.0) -> int:
+    """The first ``stmax record --seed`` whose episode starts with the pendulum 1.5-4 degrees from
+    upright: rewarded steps, then the pole falls (pendulum-swingup's reward is 0 elsewhere). The
+    recorder resets each episode from the first half of its `evaluate.episode_keys` key; were that
+    to change, the replay test reports recorded rewards that hardly vary."""
+    import jax
+    import jax.numpy as jnp
+
+    import tasks
+
+    task = tasks.load("pendulum-swingup")
+    seeds = jnp.arange(2000)
+
+    def cos_from_upright(seed):
+        k_reset, _ = jax.random.split(evaluate.episode_keys(seed, 1)[0])
+        return task.reset(k_reset).obs[0]  # the pole's vertical orientation, cos(angle)
+
+    c = np.asarray(jax.jit(jax.vmap(cos_from_upright))(seeds))
+    ok = np.flatnonzero((c < np.cos(np.deg2rad(low_deg))) & (c > np.cos(np.deg2rad(high_deg))))
+    assert ok.size, "no seed starts the pendulum near upright"
+    return int(seeds[ok[0]])
 
 
 @pytest.fixture(scope="module")
@@ -259,14 +305,11 @@ def tree_run(tmp_path_factory) -> pathlib.Path:
     return out
 
 
-def test_softtreemax_policy_records_candidates(tree_run, gl, tmp_path, capsys):
+def test_softtreemax_policy_records_candidates(recorded):
     import tasks
 
     task = tasks.load("pendulum-swingup")
-    out = tmp_path / "tree_rec"
-    args = ["--max-steps", str(TREE_STEPS), "--width", str(W), "--height", str(H), "--no-progress"]
-    assert cli.main(["record", str(tree_run), "--out", str(out), "--mode", "sample", *args]) == 0
-    capsys.readouterr()
+    out = recorded(1, "sample")
     summary = json.loads((out / "summary.json").read_text())
     with np.load(out / "trajectory.npz") as z:
         traj = {k: z[k] for k in z.files}
@@ -299,3 +342,123 @@ def test_softtreemax_policy_evaluates_on_mjx_and_dm_control(tree_run, capsys):
         assert r["lengths"] == [task.episode_length] and np.isfinite(r["return_mean"])
         assert r["policy_stats"]["physics_steps"] == 5 * task.n_substeps
         assert 0 <= r["policy_stats"]["entropy"] <= np.log(K) + 1e-5
+
+
+# -- recordings and evaluations against dm-control ----------------------------------------------------
+#
+# `Task.divergence_tolerance` bounds the divergence of MJX from dm-control after DIVERGENCE_STEPS agent
+# steps from one state under the same actions: the maximum over entries of |mjx - dm| / (1 + |dm|).
+# Beyond that horizon the two diverge further (chaotically over an episode), so a recording is replayed
+# in windows of DIVERGENCE_STEPS steps, each from the recorded state at its start (the first from the
+# recorded initial state): every recorded step is checked, within the horizon the tolerance is for.
+
+# Rewards: the states agree to within divergence_tolerance (< 1e-6 here) and these tasks' rewards are
+# smooth with slopes of order one in the state (pendulum's is a step, not crossed this close), so the
+# rewards agree to float32 rounding (6e-8 at 1) plus that: 1e-6.
+REWARD_ATOL = 1e-6
+
+
+def _divergence(mjx, dm) -> float:
+    dm = np.asarray(dm, np.float64)
+    return float(np.max(np.abs(np.asarray(mjx, np.float64) - dm) / (1 + np.abs(dm))))
+
+
+def _replay_in_dm_control(task, traj: dict[str, np.ndarray], ep: int = 0) -> dict[str, float]:
+    """Worst divergence of the recorded observations, qpos, qvel (and act) from dm-control's under the
+    recorded actions, window by window, and the worst absolute error of the rewards. The tasks
+    replayed here keep no task state outside qpos/qvel (no targets)."""
+    from dm_control.rl.control import flatten_observation
+
+    env = task.dm_control_env(seed=0)
+    env.reset()
+    physics = env.physics
+    length = int(traj["lengths"][ep])
+    worst = {"observations": 0.0, "qpos": 0.0, "qvel": 0.0, "reward": 0.0}
+    for start in range(0, length, DIVERGENCE_STEPS):
+        with physics.reset_context():
+            physics.data.qpos[:] = traj["qpos"][ep, start]
+            physics.data.qvel[:] = traj["qvel"][ep, start]
+            if "act" in traj:
+                physics.data.act[:] = traj["act"][ep, start]
+        obs = flatten_observation(env.task.get_observation(physics))["observations"]
+        worst["observations"] = max(worst["observations"],
+                                    _divergence(traj["observations"][ep, start], obs))
+        for t in range(start, min(start + DIVERGENCE_STEPS, length)):
+            ts = env.step(traj["actions"][ep, t])
+            for k in ("qpos", "qvel", "act"):
+                if k in traj:
+                    now = _divergence(traj[k][ep, t + 1], getattr(physics.data, k))
+                    worst[k] = max(worst.get(k, 0.0), now)
+            if t + 1 < length:  # the observation the next action was chosen at
+                obs = flatten_observation(ts.observation)["observations"]
+                worst["observations"] = max(worst["observations"],
+                                            _divergence(traj["observations"][ep, t + 1], obs))
+            worst["reward"] = max(worst["reward"], abs(float(traj["rewards"][ep, t]) - ts.reward))
+    return worst
+
+
+def _trajectory(folder: pathlib.Path) -> dict[str, np.ndarray]:
+    with np.load(folder / "trajectory.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+@pytest.mark.parametrize("mode", evaluate.MODES)
+@pytest.mark.parametrize("depth", [0, 1])
+def test_recording_replays_in_dm_control(recorded, depth, mode):
+    """`stmax record`'s trajectory.npz: dm-control, driven by the recorded actions from the recorded
+    states, passes through the recorded states, observations and rewards."""
+    import tasks
+
+    folder = recorded(depth, mode)
+    summary = json.loads((folder / "summary.json").read_text())
+    task = tasks.load(summary["task"])
+    traj = _trajectory(folder)
+    assert summary["depth"] == depth and summary["mode_requested"] == mode
+    assert traj["lengths"].tolist() == [STEPS if depth == 0 else TREE_STEPS]
+    rewards = traj["rewards"][0]
+    # successive rewards differ by more than the tolerance: a reward of another step would show
+    assert np.abs(np.diff(rewards)).max() > 10 * REWARD_ATOL, f"rewards hardly vary: {rewards}"
+    worst = _replay_in_dm_control(task, traj)
+    tol = task.divergence_tolerance
+    reward = worst.pop("reward")
+    assert reward <= REWARD_ATOL, f"{task.name} mode {mode}: rewards differ by {reward:.2e}"
+    for k, v in worst.items():
+        assert v <= tol, f"{task.name} mode {mode}: {k} diverge by {v:.2e} (tolerance {tol})"
+
+
+def test_recorded_modes_are_different_executions(recorded):
+    """Each mode runs its own policy: a tree's mean, argmax and sample act differently from the same
+    start; a Gaussian policy's argmax is its mean, recorded as such."""
+    actions = {(d, m): _trajectory(recorded(d, m))["actions"] for d in (0, 1) for m in evaluate.MODES}
+    for depth in (0, 1):
+        np.testing.assert_array_equal(_trajectory(recorded(depth, "mean"))["qpos"][:, 0],
+                                      _trajectory(recorded(depth, "sample"))["qpos"][:, 0])
+    np.testing.assert_array_equal(actions[0, "argmax"], actions[0, "mean"])
+    assert json.loads((recorded(0, "argmax") / "summary.json").read_text())["mode"] == "mean"
+    for a, b in [((0, "mean"), (0, "sample")), ((1, "mean"), (1, "argmax")), ((1, "mean"), (1, "sample")),
+                 ((1, "argmax"), (1, "sample"))]:
+        assert np.abs(actions[a] - actions[b]).max() > 1e-3, (a, b)
+
+
+EVAL_EPISODES = {"mjx": 64, "dm_control": 12}
+Z_MAX = 3.0  # |difference of the means| / its standard error
+
+
+@pytest.mark.parametrize("mode", ["mean", "sample"])
+def test_eval_mjx_and_dm_control_agree_within_standard_errors(run, mode, capsys):
+    """`stmax eval` on MJX and with ``--backend dm_control`` estimate the same expected return of the
+    policy: the difference of their means is within Z_MAX standard errors (Welch). The depth-0 run's
+    returns spread (over initial states, and over the action noise in mode sample); the check fails
+    for gross errors of either backend, e.g. the observation's entries in the wrong order, or the
+    same action noise at every step. This barely trained policy's return depends little on its
+    feedback, so small errors do not show here: the replays above are the exact check."""
+    stats = {}
+    for backend, n in EVAL_EPISODES.items():
+        argv = ["eval", str(run), "--episodes", str(n), "--mode", mode, "--backend", backend, "--json"]
+        assert cli.main(argv) == 0
+        r = np.asarray(json.loads(capsys.readouterr().out)["returns"])
+        assert len(r) == n and r.std() > 10, f"{backend}: returns without spread {r}"
+        stats[backend] = (r.mean(), r.var(ddof=1) / n)
+    (m1, v1), (m2, v2) = stats.values()
+    z = abs(m1 - m2) / np.sqrt(v1 + v2)
+    assert z < Z_MAX, f"mode {mode}: MJX {m1:.1f} vs dm-control {m2:.1f}, {z:.1f} standard errors apart"
