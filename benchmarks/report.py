@@ -596,6 +596,13 @@ EST_ROWS = {  # task -> [(label, run folder)]
 }
 
 
+GPU_EST_GPU = "gpu/estimators-gpu-h200-2026-12-16/"
+EST_GPU_ROWS = {task: [(f"depth 1, K=8, {est}",
+                        f"{task}-{est}/{task}-depth1" + ("-exact" if est == "exact" else ""))
+                       for est in ("snis", "exact")]
+                for task in ("cartpole-swingup", "pendulum-swingup", "cheetah-run")}
+
+
 def _mode_evals(run: Run, mode: str) -> list[Eval]:
     rows = [json.loads(line) for line in (run.dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
     out = []
@@ -610,11 +617,20 @@ def _mode_evals(run: Run, mode: str) -> list[Eval]:
 
 def estimators_gpu(results: pathlib.Path) -> str:
     """The tree's estimators and ablations at the CPU preset, 5 seeds: return by evaluation mode."""
+    return _estimator_tables(results, GPU_EST, EST_ROWS, "16")
+
+
+def estimators_gpu_config(results: pathlib.Path) -> str:
+    """The estimators at depth 1 with the GPU configs, 5 seeds."""
+    return _estimator_tables(results, GPU_EST_GPU, EST_GPU_ROWS, "128")
+
+
+def _estimator_tables(results: pathlib.Path, base: str, groups: dict, episodes: str) -> str:
     srcs, tables = Sources(), []
-    for task, rows in EST_ROWS.items():
+    for task, rows in groups.items():
         body = []
         for label, rel in rows:
-            run = Run(results, GPU_EST + rel)
+            run = Run(results, base + rel)
             ref = srcs.ref(run.source, run.rel)
             det, sto, alone = (_mode_evals(run, m) for m in ("mean", "sample", "proposal"))
             if not det:
@@ -627,17 +643,20 @@ def estimators_gpu(results: pathlib.Path) -> str:
                          cell(sto[-1] if sto else None, run.seeds, time=False),
                          cell(alone[-1] if alone else None, run.seeds, time=False),
                          f"{ent[-1]:.2f}" if ent else "-",
-                         str((run.summary or {}).get("task_steps_per_decision", "-"))])
-        tables.append([f"**{task}** (return, mean ± std over 5 seeds of each seed's 16 episodes)", "",
+                         str((run.summary or {}).get("task_steps_per_decision", "-")),
+                         steps(run.env_steps()) + ("" if run.complete else " (cut)")])
+        tables.append([f"**{task}** (return, mean ± std over 5 seeds of each seed's {episodes} episodes)", "",
                        *markdown_table(["run", "cmd", "`mean`, at ½ budget", "`mean`, at the end",
                                         "`sample`, at the end", "`proposal` alone, at the end",
-                                        "candidate entropy (last iteration)", "task steps / decision"],
+                                        "candidate entropy (last iteration)", "task steps / decision",
+                                        "env steps per seed"],
                                        body)])
     return block(srcs, *tables)
 
 
 BLOCKS: dict[str, Callable[[pathlib.Path], str]] = {
     "estimators-gpu": estimators_gpu,
+    "estimators-gpu-config": estimators_gpu_config,
     "env-gpu": env_gpu,
     "model-edits-cpu": model_edits_cpu,
     "tree-gpu": tree_gpu,

@@ -1,0 +1,64 @@
+task: cartpole-swingup
+env:
+  num_envs: 2048
+  reset_pool: 0
+  stagger: true
+network:
+  policy_hidden:
+  - 32
+  - 32
+  - 32
+  - 32
+  value_hidden:
+  - 256
+  - 256
+  - 256
+  - 256
+  - 256
+  activation: swish
+  init_log_std: 0.0
+  min_std: 0.001
+  state_dependent_std: true
+ppo:
+  num_steps: 30
+  num_epochs: 16
+  num_minibatches: 2
+  learning_rate: 0.001
+  lr_schedule: constant
+  gamma: 0.995
+  gae_lambda: 0.95
+  clip_eps: 0.3
+  vf_coef: 0.5
+  ent_coef: 0.01
+  max_grad_norm: 1.0
+  reward_scaling: 10.0
+  normalize_obs: true
+  normalize_advantages: true
+tree:
+  depth: 1
+  branching:
+  - 8
+  variant: C
+  behaviour: proposal
+  estimator: exact
+  leaf: value
+  max_width: 0
+  gaussian_sigma: 0.3
+  mean_candidate: false
+  beta_init: 1.0
+  learn_beta: true
+  candidate_ent_coef: 0.0
+  leaf_hidden:
+  - 256
+  - 256
+  memory_budget_gb: 16.0
+eval:
+  every: 10
+  num_envs: 128
+train:
+  total_env_steps: 3000000
+  seed: 0
+  num_seeds: 5
+  checkpoint_every: 10
+  keep_checkpoints: 3
+  iterations_per_call: 1
