@@ -29,12 +29,9 @@ import mujoco
 import numpy as np
 from flax import struct
 
-from tasks import small_linalg
-
 with contextlib.redirect_stdout(io.StringIO()):  # mujoco.mjx prints when the optional warp is absent
     from mujoco import mjx
 
-small_linalg.install_from_env()
 
 
 @struct.dataclass
@@ -232,7 +229,7 @@ class Task:
         self.action_size = int(self.mj_model.nu)
         self._data0 = mjx.make_data(self.model)
         self.setup()
-        dummy = self._obs_dict(self._data0, self.default_aux())
+        dummy = self.get_observation(self._data0, self.default_aux())
         self.observation_spec = {k: int(np.size(v)) for k, v in dummy.items()}
         self.obs_size = int(sum(self.observation_spec.values()))
         self._from_arrays = jax.jit(self.state_from_arrays)
@@ -291,9 +288,6 @@ class Task:
     def qpos0(self) -> jax.Array:
         return self._data0.qpos
 
-    def _obs_dict(self, data: mjx.Data, aux: dict[str, jax.Array]) -> Mapping[str, Any]:
-        return self.get_observation(data, aux)
-
     def observation(self, state: State) -> jax.Array:
         """Flat observation of ``state`` (dm-control's ``flatten_observation`` order)."""
         return self._flat_obs(state.data, state.aux)
@@ -303,7 +297,7 @@ class Task:
         return jnp.asarray(self.get_reward(state.data, state.aux), jnp.float32)
 
     def _flat_obs(self, data: mjx.Data, aux: dict[str, jax.Array]) -> jax.Array:
-        parts = self._obs_dict(data, aux).values()
+        parts = self.get_observation(data, aux).values()
         return jnp.concatenate([jnp.ravel(jnp.asarray(p, jnp.float32)) for p in parts])
 
     def reset(self, key: jax.Array) -> State:

@@ -52,8 +52,23 @@ def test_triangular_solve_matches_lax(n):
         np.testing.assert_allclose(got, want, rtol=2e-4, atol=2e-4, err_msg=str(kw))
 
 
-def test_cpu_has_small_lowerings_by_default():
-    """`tasks.base`'s import put them in place (unless STMAX_SMALL_LINALG=0 is set)."""
+def test_importing_tasks_installs_nothing_and_the_entry_points_do():
+    """In a fresh process: importing `tasks` (and loading a task) leaves JAX's lowerings alone; the
+    ``stmax`` command installs the small ones (unless STMAX_SMALL_LINALG=0)."""
+    import subprocess
+    import sys
+
+    code = ("import tasks; from tasks import small_linalg; tasks.load('pendulum-swingup'); "
+            "print(small_linalg.installed('cpu')); from stmax_mjx import cli; cli.main(['tasks', '--json']); "
+            "print(small_linalg.installed('cpu'))")
+    env = {k: v for k, v in os.environ.items() if k != "STMAX_SMALL_LINALG"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    lines = out.stdout.strip().splitlines()
+    assert lines[0] == "False" and lines[-1] == "True", out.stdout
+
+
+def test_cpu_has_small_lowerings_in_the_test_session():
+    """tests/conftest.py installs them as the library's entry points do (unless STMAX_SMALL_LINALG=0)."""
     if os.environ.get("STMAX_SMALL_LINALG") == "0":
         pytest.skip("STMAX_SMALL_LINALG=0")
     assert small_linalg.installed("cpu")
