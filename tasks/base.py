@@ -206,7 +206,7 @@ class Task:
 
     def __init__(self, edits: tuple[ModelEdit, ...] | None = None):
         self.edits = self.model_edits if edits is None else tuple(edits)
-        spec = load_dm_control_spec(self.domain, *self.model_args)
+        spec = self.load_spec()
         for edit in self.edits:
             edit.apply(spec)
         self.mj_model = spec.compile()
@@ -235,6 +235,12 @@ class Task:
         self._from_arrays = jax.jit(self.state_from_arrays)
 
     # -- to implement per task ------------------------------------------------------------------
+
+    def load_spec(self) -> mujoco.MjSpec:
+        """dm-control's model of this task, before the edits. Default: the domain's
+        ``get_model_and_assets(*model_args)``; tasks whose dm-control model is built otherwise
+        (manipulator's ``make_model``) override this."""
+        return load_dm_control_spec(self.domain, *self.model_args)
 
     def setup(self) -> None:
         """Called once the model is built, before anything is computed: look up model indices
