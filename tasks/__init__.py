@@ -28,6 +28,8 @@ _REGISTRY: dict[str, tuple[str, str]] = {
     "finger-spin": ("tasks.finger", "Spin"),
     "finger-turn_easy": ("tasks.finger", "TurnEasy"),
     "finger-turn_hard": ("tasks.finger", "TurnHard"),
+    "fish-swim": ("tasks.fish", "Swim"),
+    "fish-upright": ("tasks.fish", "Upright"),
     "hopper-stand": ("tasks.hopper", "Stand"),
     "hopper-hop": ("tasks.hopper", "Hop"),
     "pendulum-swingup": ("tasks.pendulum", "Swingup"),
