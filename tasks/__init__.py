@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import importlib
 
-from tasks import contact_frame
+from tasks import mjx_contacts
 from tasks.base import ModelEdit, State, Task
 
-contact_frame.install()  # MuJoCo's capsule-plane contact frame on MJX (tasks/contact_frame.py)
+mjx_contacts.install()  # MuJoCo's contact geometry where MJX's differs (tasks/mjx_contacts.py)
 
 # name -> (module, class). Modules are imported on first use.
 _REGISTRY: dict[str, tuple[str, str]] = {
