@@ -421,7 +421,7 @@ def test_acting_log_prob_and_loss_entropy_follow_the_variant_and_leaf(leaf):
     ref = {v: _np_tree_logits(_ppo_with(leaf), ts.params, tree, v) for v in softtreemax.VARIANTS}
     assert abs(_np_entropy(ref["C"]) - _np_entropy(ref["E"])) > 1e-3, "the variants must differ here"
     acting = _np_log_softmax(ref["C"])[np.arange(len(choice)), choice]
-    np.testing.assert_allclose(mb["log_prob"], acting, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(mb["log_prob"]).reshape(-1), acting, rtol=1e-5, atol=1e-5)
     for variant in softtreemax.VARIANTS:
         (_, metrics), _ = _loss_fn(_ppo_with(leaf, variant=variant))(ts.params, mb)
         np.testing.assert_allclose(float(metrics["candidate_entropy"]), _np_entropy(ref[variant]),
