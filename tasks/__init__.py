@@ -32,6 +32,7 @@ _REGISTRY: dict[str, tuple[str, str]] = {
     "fish-upright": ("tasks.fish", "Upright"),
     "hopper-stand": ("tasks.hopper", "Stand"),
     "hopper-hop": ("tasks.hopper", "Hop"),
+    "manipulator-bring_ball": ("tasks.manipulator", "BringBall"),
     "pendulum-swingup": ("tasks.pendulum", "Swingup"),
     "point_mass-easy": ("tasks.point_mass", "Easy"),
     "reacher-easy": ("tasks.reacher", "Easy"),
