@@ -49,6 +49,14 @@ PLANS: dict[str, list[tuple[str, list[str]]]] = {
           for task, n in (("cartpole-swingup", 3_000_000), ("pendulum-swingup", 4_000_000),
                           ("cheetah-run", 2_000_000)) for est in ("snis", "exact")],
     ],
+    "depth-gpu": [  # the GPU configs (2048 envs), 5 seeds: walker-walk and cheetah-run by depth
+        *[(f"{task}-d{d}", [task, "--preset", "gpu", "--seeds", "5", "--steps", str(n), "--depths", str(d),
+                            "--branching", "8,2", "--set", f"eval.every={every}", "eval.num_envs=32",
+                            "train.checkpoint_every=1000"])
+          for task, runs in (("walker-walk", ((0, 6_000_000, 10), (1, 1_500_000, 4), (2, 600_000, 2))),
+                             ("cheetah-run", ((0, 12_000_000, 20), (1, 3_000_000, 5), (2, 1_200_000, 2))))
+          for d, n, every in runs],
+    ],
     "smoke": [  # a few seconds on a CPU: checks the plan machinery
         ("tiny", ["pendulum-swingup", "--preset", "cpu", "--seeds", "1", "--steps", "2048",
                   "--depths", "0", "--set", "eval.every=0", "network.policy_hidden=[8]",
