@@ -57,6 +57,17 @@ PLANS: dict[str, list[tuple[str, list[str]]]] = {
                              ("cheetah-run", ((0, 12_000_000, 20), (1, 3_000_000, 5), (2, 1_200_000, 2))))
           for d, n, every in runs],
     ],
+    "distill": [  # CPU preset, 5 seeds: tree and tree-free (proposal) returns, with and without distillation
+        *[(f"{task}-d{d}{'-' + tag if tag else ''}",
+           [task, "--preset", "cpu", "--seeds", "5", "--steps", str(n), "--depths", str(d), "--branching",
+            "8,2,2", *(["--tag", tag] if tag else []), "--set", f"eval.every={every}",
+            *([f"tree.distill_coef={coef}"] if coef else [])])
+          for task, n, every, best in (("cartpole-swingup", 163_840, 10, 3),
+                                       ("pendulum-swingup", 614_400, 30, 2), ("cheetah-run", 122_880, 10, 2))
+          for d, tag, coef in ((0, "", 0), (1, "", 0), (1, "distill", 1.0), (best, "", 0),
+                               (best, "distill", 1.0), (1, "distill01", 0.1))
+          if not (task == "cheetah-run" and tag == "distill01")],
+    ],
     "smoke": [  # a few seconds on a CPU: checks the plan machinery
         ("tiny", ["pendulum-swingup", "--preset", "cpu", "--seeds", "1", "--steps", "2048",
                   "--depths", "0", "--set", "eval.every=0", "network.policy_hidden=[8]",
