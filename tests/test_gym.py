@@ -25,6 +25,9 @@ import tasks.gym as tgym
 
 NAME = "cartpole-swingup"
 NUM_ENVS = 8
+# check_env on cartpole and on one task each of fish, humanoid, manipulator and swimmer (the cheapest
+# of each to compile); benchmarks/gym_check_env.py runs it on every task (its results: docs/tasks.md).
+CHECK_ENV_TASKS = (NAME, "fish-swim", "humanoid-stand", "manipulator-bring_ball", "swimmer-swimmer6")
 
 
 @functools.cache
@@ -61,10 +64,11 @@ def test_registered_and_idempotent():
     assert "stmax/cartpole-swingup-v0" in gymnasium.registry
 
 
-def test_check_env():
+@pytest.mark.parametrize("name", CHECK_ENV_TASKS)
+def test_check_env(name):
     render = _gl_error() is None
     # Made through gymnasium so that it has a spec (the checker then also tries other render modes).
-    env = gymnasium.make(tgym.env_id(NAME), render_mode="rgb_array" if render else None).unwrapped
+    env = gymnasium.make(tgym.env_id(name), render_mode="rgb_array" if render else None).unwrapped
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*infinity.*")  # the obs box is unbounded
         check_env(env, skip_render_check=not render)
