@@ -131,6 +131,33 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_variance(args: argparse.Namespace) -> int:
+    import pathlib
+    import shlex
+
+    from stmax_mjx import train, variance
+
+    if (args.run_dir is None) == (args.task is None):
+        raise UsageError("give a RUN_DIR or --task TASK (one of them)")
+    if args.warmup < 0 or args.batches_per_call < 1 or args.bootstrap < 100:
+        raise UsageError("--warmup must be >= 0, --batches-per-call >= 1, --bootstrap >= 100")
+    if args.json and not pathlib.Path(args.json).resolve().parent.is_dir():
+        raise UsageError(f"--json {args.json}: folder {pathlib.Path(args.json).parent} does not exist")
+    preset = train.default_preset() if args.preset == "auto" else args.preset
+    plan = variance.plan(run_dir=args.run_dir, task=args.task, checkpoint=args.checkpoint,
+                         at_return=args.at_return, depths=args.depths, overrides=args.set or [],
+                         preset=preset, batches=args.batches)
+    doc = variance.run_plan(plan, args.batches, warmup=args.warmup,
+                            batches_per_call=args.batches_per_call, bootstrap=args.bootstrap,
+                            progress=not args.no_progress,
+                            command="stmax " + shlex.join(sys.argv[1:]))
+    print(variance.format_table(doc))
+    if args.json:
+        pathlib.Path(args.json).write_text(json.dumps(doc))
+        print(f"wrote {args.json}", file=sys.stderr)
+    return 0
+
+
 def _add_policy_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory written by `stmax train`")
     p.add_argument("--checkpoint", type=int, metavar="ITER",
@@ -207,6 +234,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["mean", "sample", "proposal"], default="mean",
                    help="which of the training-time evaluations to plot")
     p.set_defaults(func=_cmd_plot)
+    p = sub.add_parser(
+        "variance", help="policy-gradient variance at fixed parameters, by tree depth",
+        description="Draw N independent rollout batches per depth at fixed parameters (a checkpoint "
+        "of RUN_DIR, each seed its own, or --task's initial parameters) and report, per parameter "
+        "group (proposal, leaf, log_beta, all), the variance of the batch policy gradient (ratio 1, "
+        "raw GAE advantages, no value loss or entropy), the squared norm of its mean, their ratio "
+        "(normalised variance) and the mean cosine between batches, with bootstrap 95%% intervals. "
+        "A checkpoint of one depth is measured at another with the same proposal (phi is the "
+        "proposal at every depth), the run's critic as the value leaf, and beta from the run or "
+        "fixed with --set tree.learn_beta=false tree.beta_init=B; tree.branching is cut to each "
+        "depth. See docs/variance.md.")
+    p.add_argument("run_dir", nargs="?", metavar="RUN_DIR", help="a run directory of `stmax train`")
+    p.add_argument("--task", help="measure this task's config at its initial parameters instead")
+    p.add_argument("--checkpoint", type=int, metavar="ITER", help="checkpoint iteration (default: newest)")
+    p.add_argument("--at-return", type=float, metavar="F",
+                   help="per seed, the first checkpoint whose evaluation return reached F x that "
+                        "seed's final return (needs checkpoints at evaluated iterations)")
+    p.add_argument("--depths", type=int, nargs="+", metavar="D", help="depths to measure (default: the "
+                   "config's)")
+    p.add_argument("--batches", type=int, default=32, metavar="N", help="batches per depth (>= 8, "
+                   "default 32)")
+    p.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE",
+                   help="override config keys of the measurement, e.g. tree.variant=E")
+    p.add_argument("--preset", choices=["auto", "cpu", "gpu", "none"], default="auto",
+                   help="size preset with --task (auto: gpu if JAX sees one, else cpu)")
+    p.add_argument("--warmup", type=int, default=0, metavar="W", help="roll each env a random "
+                   "0..W steps with the proposal before a batch (default 0: batches from resets)")
+    p.add_argument("--batches-per-call", type=int, default=1, metavar="K",
+                   help="batches vmapped into one call (more fills a GPU; default 1)")
+    p.add_argument("--bootstrap", type=int, default=1000, metavar="B", help="bootstrap replicates")
+    p.add_argument("--json", metavar="FILE", help="write every figure (and the Gram matrices) here")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_variance)
     return parser
 
 
