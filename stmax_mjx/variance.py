@@ -23,8 +23,10 @@ head, or the critic with ``tree.leaf: value_pg``), ``log_beta`` (with ``tree.lea
                           N when the noise dominates)
     cosine                mean_{i != j} cos(g_i, g_j) between independent batches' gradients
 
-each with a percentile bootstrap 95% interval that resamples batches (pairs of distinct batches for
-``signal`` and ``cosine``, so that a batch drawn twice is not paired with itself). Everything is
+each with a percentile bootstrap 95% interval that resamples batches. The figures are written as
+averages over pairs of distinct batches (``variance = mean_i |g_i|^2 - signal``), and a resample
+pairs only distinct batches (a batch drawn twice is not paired with itself), so that a resample's
+expected figure is the sample's own and the intervals are not shifted. Everything is
 computed from each seed's Gram matrix ``G G^T`` of the N batch gradients, which the JSON keeps, so
 figures and paired ratios between configurations (`ratio`) can be recomputed from it. Over seeds
 (each seed its own parameters, vmapped), ``variance``, ``mean_sq_norm``, ``signal`` and ``cosine``
@@ -232,8 +234,10 @@ def _figures(K: np.ndarray, w: np.ndarray) -> dict[str, np.ndarray]:
     cd = np.einsum("snn->sn", C)
     qc = np.einsum("srn,snm,srm->sr", w, C, w)
     mean_sq = q / n**2
-    variance = (np.einsum("srn,sn->sr", w, d) - q / n) / (n - 1)
     signal = (q - np.einsum("srn,sn->sr", w2, d)) / pairs
+    # tr Cov = mean_i |g_i|^2 - mean_{i != j} g_i . g_j (the unbiased covariance's trace when all
+    # weights are 1); in this form a resample's expectation is the sample's own figure
+    variance = np.einsum("srn,sn->sr", w, d) / n - signal
     cosine = (qc - np.einsum("srn,sn->sr", w2, cd)) / pairs
     return {"variance": variance, "mean_sq_norm": mean_sq, "signal": signal, "cosine": cosine}
 
