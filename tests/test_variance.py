@@ -36,7 +36,7 @@ W = np.array([0.8, -0.5], np.float32)
 B0 = 0.6
 ENVS, STEPS = 16, 8  # n = 128 transitions per batch
 BATCHES = 64
-REPLICATES = 200  # independent measurements, as vmapped "seeds" of the same parameters
+REPLICATES = 400  # independent measurements, as vmapped "seeds" of the same parameters
 
 
 class LinearBandit(Bandit):
@@ -87,12 +87,12 @@ def gradients(scale: float = 1.0) -> np.ndarray:
 
 
 def test_closed_form_mean_and_covariance():
-    """Over all replicates (pooled: 200 x 64 batches), the mean gradient is -w and every figure's
-    interval holds its closed form; the plain ratio tr Cov / |mean g|^2 of one replicate is biased
-    low by about 1 / (1 + nvar / N) as its docstring says."""
-    g = gradients()
+    """Pooled over 200 replicates (200 x 64 batches), the mean gradient is -w and every figure's
+    95% interval holds its closed form (a 95% test at these fixed keys); the plain ratio
+    tr Cov / |mean g|^2 of one replicate is biased low by about 1 / (1 + nvar / N), as documented."""
+    g = gradients()[:200]
     np.testing.assert_allclose(g.reshape(-1, D).mean(0), -W, atol=0.02)
-    st = variance.stats_from_gram(variance.gram(g), variance.bootstrap_indices(REPLICATES, BATCHES, 300))
+    st = variance.stats_from_gram(variance.gram(g), variance.bootstrap_indices(200, BATCHES, 300))
     for name, want in truth().items():
         lo, hi = st[f"{name}_ci"]
         assert lo <= want <= hi, (name, want, st[name], lo, hi)
@@ -130,7 +130,7 @@ def test_reward_scale():
 
 
 def test_bootstrap_coverage():
-    """Each of 200 independent replicates' 95% interval (64 batches) holds the closed form at about
+    """Each of 400 independent replicates' 95% interval (64 batches) holds the closed form at about
     the nominal rate (percentile intervals of a variance undercover slightly at this size)."""
     g = gradients()
     t = truth()
@@ -142,7 +142,7 @@ def test_bootstrap_coverage():
             lo, hi = st[f"{k}_ci"]
             hits[k] += lo <= want <= hi
     rates = {k: v / REPLICATES for k, v in hits.items()}
-    assert all(0.90 <= rate <= 0.99 for rate in rates.values()), rates
+    assert all(0.91 <= rate <= 0.98 for rate in rates.values()), rates
 
 
 # -- input checks, before anything compiles -------------------------------------------------------
