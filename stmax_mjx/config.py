@@ -115,6 +115,10 @@ class TrainConfig:
     the call. More than 1 saves the host's per-call cost (dispatch, fetching metrics) on a GPU.
     eval.every and checkpoint_every must be multiples of it; the run's iterations are rounded up
     to one."""
+    variance_every: int = 0
+    """Every this many iterations, record the policy-gradient variance figures of ``stmax
+    variance`` (16 batches of the run's own policy at its current parameters) into metrics.jsonl as
+    a ``{"kind": "variance"}`` row; 0: never. A multiple of iterations_per_call."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -384,13 +388,15 @@ def validate(cfg: Config) -> None:
         "ppo.max_grad_norm": cfg.ppo.max_grad_norm,
         "tree.depth": cfg.tree.depth,
         "train.seed": cfg.train.seed,
+        "train.variance_every": cfg.train.variance_every,
     }
     for key, value in non_negative.items():
         if value < 0:
             raise ConfigError(f"{key}: must be >= 0, got {value}")
     k = cfg.train.iterations_per_call
     for key, value in (("eval.every", cfg.eval.every),
-                       ("train.checkpoint_every", cfg.train.checkpoint_every)):
+                       ("train.checkpoint_every", cfg.train.checkpoint_every),
+                       ("train.variance_every", cfg.train.variance_every)):
         if value % k:
             raise ConfigError(f"{key}: must be a multiple of train.iterations_per_call = {k}, "
                               f"got {value}")

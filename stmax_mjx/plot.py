@@ -71,6 +71,24 @@ def learning_curve(run_dir: pathlib.Path | str, x: str = "steps", mode: str = "m
     return {"x": xs, "mean": mean, "low": low, "high": high, "band": band, "seeds": seeds}
 
 
+def variance_curve(run_dir: pathlib.Path | str, x: str = "steps", group: str = "proposal",
+                   figure: str = "normalized_variance") -> dict[str, Any] | None:
+    """``{"x", "y", "low", "high"}`` of a run's ``{"kind": "variance"}`` rows (``train.variance_every``)
+    for one group and figure (its bootstrap 95% interval as the band), or None if it has none."""
+    rows = sorted((r for r in read_metrics(run_dir) if r["kind"] == "variance" and f"{group}/{figure}" in r),
+                  key=lambda r: r["iteration"])
+    if not rows:
+        return None
+
+    def num(v):
+        return np.nan if v is None else float(v)
+
+    return {"x": np.array([r["env_steps"] if x == "steps" else r["time"] for r in rows], np.float64),
+            "y": np.array([num(r[f"{group}/{figure}"]) for r in rows]),
+            "low": np.array([num(r[f"{group}/{figure}_ci"][0]) for r in rows]),
+            "high": np.array([num(r[f"{group}/{figure}_ci"][1]) for r in rows])}
+
+
 def labels(run_dirs: Sequence[pathlib.Path]) -> list[str]:
     """Labels from the configs; the folder name is added to those that collide."""
     base = [run_label(d) for d in run_dirs]
@@ -122,12 +140,27 @@ def plot_runs(run_dirs: Sequence[pathlib.Path | str], out: pathlib.Path | str, x
     run_dirs = [pathlib.Path(d) for d in run_dirs]
     curves = [learning_curve(d, x, mode) for d in run_dirs]
     names = labels(run_dirs)
+    variances = [variance_curve(d, x) for d in run_dirs]
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for c, name in zip(curves, names, strict=True):
+    if any(v is not None for v in variances):  # the gradient variance beside the return
+        fig, (ax, vax) = plt.subplots(1, 2, figsize=(13, 4.5))
+    else:
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        vax = None
+    for c, v, name in zip(curves, variances, names, strict=True):
         (line,) = ax.plot(c["x"], c["mean"], marker="o" if len(c["x"]) < 20 else None, ms=3,
                           label=f"{name} ({c['band']})")
         ax.fill_between(c["x"], c["low"], c["high"], color=line.get_color(), alpha=0.2, lw=0)
+        if vax is not None and v is not None:
+            vax.plot(v["x"], v["y"], marker="o", ms=3, color=line.get_color(), label=name)
+            vax.fill_between(v["x"], v["low"], v["high"], color=line.get_color(), alpha=0.2, lw=0)
+    if vax is not None:
+        vax.set_yscale("log")
+        vax.set_xlabel(ax.get_xlabel() or ("env steps per seed" if x == "steps" else "wall-clock time (s)"))
+        vax.set_ylabel("normalised PG variance, proposal (tr Cov / |E g|^2)")
+        vax.set_title("policy-gradient variance (95% bootstrap band)")
+        vax.grid(alpha=0.3)
+        vax.legend(fontsize=8)
     ax.set_xlabel("env steps per seed" if x == "steps" else "wall-clock time (s)")
     what = {"mean": "deterministic policy", "sample": "stochastic policy", "proposal": "proposal alone"}
     ax.set_ylabel(f"eval return ({what.get(mode, mode)})")

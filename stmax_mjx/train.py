@@ -173,7 +173,8 @@ def compile_key(cfg: config.Config) -> config.Config:
     cadence, and the run length where no schedule depends on it) set to their defaults: configs
     with the same key share one `Trainer` and its compiled functions. The seed is an argument of
     the compiled functions (`seed_keys`, `eval_keys` take it from the run's own config)."""
-    host = dataclasses.replace(cfg.train, seed=0, checkpoint_every=1, keep_checkpoints=1)
+    host = dataclasses.replace(cfg.train, seed=0, checkpoint_every=1, keep_checkpoints=1,
+                               variance_every=0)
     if cfg.ppo.lr_schedule == "constant":
         host = dataclasses.replace(host, total_env_steps=1)
     return dataclasses.replace(cfg, train=host, eval=dataclasses.replace(cfg.eval, every=0))
@@ -197,6 +198,7 @@ class MetricsLog:
     """Appends to metrics.jsonl, metrics.csv (train) and eval.csv (eval)."""
 
     TRAIN_CSV, EVAL_CSV, JSONL = "metrics.csv", "eval.csv", "metrics.jsonl"
+    VARIANCE_CSV = "variance.csv"
 
     def __init__(self, run_dir: pathlib.Path):
         self.dir = run_dir
@@ -207,7 +209,7 @@ class MetricsLog:
         self._write_csv(record)
 
     def _write_csv(self, record: dict[str, Any]) -> None:
-        name = self.EVAL_CSV if record["kind"] == "eval" else self.TRAIN_CSV
+        name = {"eval": self.EVAL_CSV, "variance": self.VARIANCE_CSV}.get(record["kind"], self.TRAIN_CSV)
         row = {k: v for k, v in record.items() if not isinstance(v, list)}
         path = self.dir / name
         new = not path.exists()
@@ -228,7 +230,7 @@ class MetricsLog:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, self.dir / self.JSONL)
-        for name in (self.TRAIN_CSV, self.EVAL_CSV):
+        for name in (self.TRAIN_CSV, self.EVAL_CSV, self.VARIANCE_CSV):
             (self.dir / name).unlink(missing_ok=True)
         for r in records:
             self._write_csv(r)
@@ -362,7 +364,8 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
         finish(it, metrics)
         do_eval = bool(cfg.eval.every) and (it % cfg.eval.every == 0 or it == n_iter)
         do_ckpt = it % cfg.train.checkpoint_every == 0 or it == end
-        if not (do_eval or do_ckpt):
+        do_var = bool(cfg.train.variance_every) and it % cfg.train.variance_every == 0
+        if not (do_eval or do_ckpt or do_var):
             continue
         env_steps = it * steps_per_iter
         elapsed = prior_time + time.perf_counter() - t0
@@ -371,6 +374,10 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
             for mode, r in returns.items():
                 log.write(eval_record(r, mode, it, env_steps, elapsed))
             last_eval = float(returns["mean"].mean())
+        if do_var:  # the figures of `stmax variance` at the current parameters (docs/variance.md)
+            from stmax_mjx import variance
+
+            log.write(variance.training_record(cfg, ts, it, env_steps, elapsed))
         if do_ckpt:
             checkpoint.save(ckpt_dir, it, ts, {**meta, "env_steps": env_steps,
                                                "time": prior_time + time.perf_counter() - t0},

@@ -1,0 +1,238 @@
+"""The gradient-variance study (docs/variance.md): `stmax variance` over depths and tree options, at
+initial parameters and at checkpoints matched by return, on cartpole-swingup and pendulum-swingup.
+
+    python benchmarks/variance_study.py --out DIR                    # the full study (CPU preset)
+    python benchmarks/variance_study.py --out DIR --parallel 8 --deadline 7200
+    python benchmarks/variance_study.py --out DIR --runs cartpole-swingup=RUN_DIR
+    python benchmarks/variance_study.py --out DIR --tiny             # minutes: validates the pipeline
+    python benchmarks/variance_study.py --out DIR --dry-run          # the plan and its cost, no work
+
+Per task: a training run (``stmax train TASK --preset cpu --seeds 5``, depth 0, a checkpoint and an
+evaluation every 20 iterations, all checkpoints kept; or the run given with ``--runs``), then jobs of
+``stmax variance`` at three *stages*: ``init`` (the run's initial parameters: the task config's
+``PPO.init`` of the same seeds), ``r30`` and ``r70`` (per seed, the first checkpoint whose evaluation
+return reached 30% / 70% of that seed's final return, ``--at-return``). The design is factorial-lite:
+
+* ``sweep``: the default configuration (C-variant, value leaf, proposal behaviour, snis, beta fixed
+  at 1: ``tree.learn_beta=false``, widths ``tree.branching=[8,2,2,2]`` cut to each depth) at depths
+  0, 1, 2, 3, and ``sweep-w32``: depth 4 with ``tree.max_width=32``;
+* one factor at a time, each at depths 1 and 2: ``variant-E``, ``estimator-exact``, ``beta-learned``
+  (``tree.learn_beta=true``, beta from the run: its initial 1); and at depths 2 and 3 (a depth-1 tree
+  has no action below its root, so the behaviour changes nothing there): ``behaviour-uniform``,
+  ``behaviour-gaussian``.
+
+Each job is one ``stmax variance`` process writing ``DIR/<task>/<stage>/<job>.json`` (every figure and
+the Gram matrices, from which `benchmarks/variance_report.py` computes the ratios to depth 0 of the
+same stage); a job whose JSON exists is skipped (the study resumes). ``--parallel N`` runs N jobs
+side by side (training runs too); ``--deadline SECONDS`` starts no job after that many seconds and
+stops running ones at it (their JSON is then missing, and the next call redoes them). The plan and an
+estimated cost are printed first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+TASKS = ("cartpole-swingup", "pendulum-swingup")
+BASE = ["tree.variant=C", "tree.leaf=value", "tree.behaviour=proposal", "tree.estimator=snis",
+        "tree.learn_beta=false", "tree.beta_init=1.0", "tree.branching=[8,2,2,2]"]
+# (job name, depths, overrides on top of BASE)
+JOBS = [
+    ("sweep", (0, 1, 2, 3), []),
+    ("sweep-w32", (4,), ["tree.max_width=32"]),
+    ("variant-E", (1, 2), ["tree.variant=E"]),
+    ("estimator-exact", (1, 2), ["tree.estimator=exact"]),
+    ("beta-learned", (1, 2), ["tree.learn_beta=true"]),
+    ("behaviour-uniform", (2, 3), ["tree.behaviour=uniform"]),
+    ("behaviour-gaussian", (2, 3), ["tree.behaviour=gaussian"]),
+]
+STAGES = {"init": None, "r30": 0.3, "r70": 0.7}
+TRAIN_SET = ["train.checkpoint_every=20", "eval.every=20", "train.keep_checkpoints=100000",
+             "train.iterations_per_call=10"]
+# Tiny: one task, 2 seeds, a short run, small batches, two stages, three jobs.
+TINY_TRAIN = ["train.total_env_steps=20480", "env.num_envs=32", "train.checkpoint_every=2",
+              "eval.every=2", "train.iterations_per_call=1", "eval.num_envs=4",
+              "train.keep_checkpoints=100000", "ppo.num_steps=16"]
+TINY_JOBS = [("sweep", (0, 1), []), ("variant-E", (1,), ["tree.variant=E"])]
+
+# Rough cost model (seconds), from this 2-core Intel Xeon: a process start, a compile per depth, and
+# task steps per second of a measurement (all seeds together) and of training.
+PROCESS_S = 15.0
+COMPILE_S = {0: 60.0, 1: 80.0, 2: 120.0, 3: 160.0, 4: 200.0}
+MEASURE_STEPS_PER_S = 80_000.0
+TRAIN_STEPS_PER_S = 15_000.0
+TRAIN_COMPILE_S = 60.0
+
+
+@dataclasses.dataclass
+class Job:
+    kind: str  # "train" or "measure"
+    task: str
+    out: pathlib.Path
+    argv: list[str]
+    cost_s: float
+    needs: pathlib.Path | None = None  # a run directory that must be trained first
+    label: str = ""
+
+
+def edges(depth: int, max_width: int = 0) -> int:
+    from stmax_mjx.tree import TreeShape
+
+    if depth == 0:
+        return 0
+    return TreeShape((8, 2, 2, 2)[:depth], max_width=max_width).edges
+
+
+def measure_cost(depths, overrides, seeds, batches, envs, steps, warmup) -> float:
+    width = 32 if "tree.max_width=32" in overrides else 0
+    total = PROCESS_S
+    for d in depths:
+        task_steps = seeds * batches * envs * (steps * (edges(d, width) + 1) + warmup)
+        total += COMPILE_S[d] + task_steps / MEASURE_STEPS_PER_S
+    return total
+
+
+def plan(args: argparse.Namespace) -> list[Job]:
+    out = pathlib.Path(args.out)
+    py = [sys.executable, "-m", "stmax_mjx.cli"]
+    given = dict(item.split("=", 1) for item in args.runs or [])
+    tasks = [TASKS[0]] if args.tiny else list(args.tasks)
+    jobs_def = TINY_JOBS if args.tiny else JOBS
+    stages = {"init": None, "r30": 0.3} if args.tiny else STAGES
+    train_set = TINY_TRAIN if args.tiny else TRAIN_SET
+    seeds, batches = (2, 8) if args.tiny else (args.seeds, args.batches)
+    envs, steps = (32, 16) if args.tiny else (64, 32)
+    train_steps = 20480 if args.tiny else 1_000_000
+    size = [s for s in train_set if s.split("=")[0] in ("env.num_envs", "ppo.num_steps")]
+    jobs: list[Job] = []
+    for task in tasks:
+        run = pathlib.Path(given[task]) if task in given else out / "runs" / task
+        if task not in given:
+            argv = [*py, "train", task, "--preset", "cpu", "--seeds", str(seeds), "--no-progress",
+                    "--set", *train_set, *(args.train_set or [])]
+            if (run / "checkpoints").is_dir() and not (run / "summary.json").is_file():
+                argv = [*py, "train", "--resume", str(run), "--no-progress"]
+            else:
+                argv += ["--out", str(run)]
+            cost = TRAIN_COMPILE_S + seeds * train_steps / TRAIN_STEPS_PER_S
+            jobs.append(Job("train", task, run / "summary.json", argv, cost, label=f"train {task}"))
+        for stage, frac in stages.items():
+            for name, depths, overrides in jobs_def:
+                path = out / task / stage / f"{name}.json"
+                src = (["--task", task, "--preset", "cpu", "--set", f"train.num_seeds={seeds}", *size]
+                       if frac is None else [str(run), "--at-return", str(frac), "--set"])
+                argv = [*py, "variance", *src, *BASE, *overrides, "--depths", *map(str, depths),
+                        "--batches", str(batches), "--warmup", str(args.warmup), "--no-progress",
+                        "--batches-per-call", str(args.batches_per_call), "--json", str(path)]
+                cost = measure_cost(depths, overrides, seeds, batches, envs, steps, args.warmup)
+                jobs.append(Job("measure", task, path, argv, cost,
+                                needs=None if frac is None else run, label=f"{task} {stage} {name}"))
+    return jobs
+
+
+def done(job: Job) -> bool:
+    return job.out.is_file()
+
+
+def ready(job: Job, jobs: list[Job]) -> bool:
+    if job.needs is None:
+        return True
+    return all(done(j) for j in jobs if j.kind == "train" and j.out.parent == job.needs)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, help="results folder (the study resumes in it)")
+    p.add_argument("--tasks", nargs="+", default=list(TASKS))
+    p.add_argument("--runs", nargs="+", metavar="TASK=RUN_DIR", help="reuse these training runs")
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--batches", type=int, default=32)
+    p.add_argument("--warmup", type=int, default=200, help="stmax variance --warmup (default 200)")
+    p.add_argument("--batches-per-call", type=int, default=1)
+    p.add_argument("--train-set", nargs="+", metavar="KEY=VALUE", help="extra overrides of the runs")
+    p.add_argument("--parallel", type=int, default=1, metavar="N", help="jobs side by side")
+    p.add_argument("--deadline", type=float, metavar="SECONDS", help="stop after this many seconds")
+    p.add_argument("--tiny", action="store_true", help="a few minutes' version, to validate")
+    p.add_argument("--dry-run", action="store_true", help="print the plan and its cost only")
+    args = p.parse_args(argv)
+    if args.parallel < 1:
+        p.error("--parallel must be >= 1")
+    for item in args.runs or []:
+        task, _, run = item.partition("=")
+        if task not in TASKS or not (pathlib.Path(run) / "config.yaml").is_file():
+            p.error(f"--runs {item}: expected TASK=RUN_DIR with TASK in {TASKS} and a run directory")
+    out = pathlib.Path(args.out)
+    jobs = plan(args)
+    todo = [j for j in jobs if not done(j)]
+    total = sum(j.cost_s for j in todo)
+    print(f"variance study -> {out}: {len(jobs)} jobs, {len(jobs) - len(todo)} done, {len(todo)} to do; "
+          f"estimated {total / 60:.0f} min of work, about {total / 60 / args.parallel:.0f} min with "
+          f"--parallel {args.parallel} (a rough model: 2-core Intel Xeon compile and step rates)")
+    for j in jobs:
+        state = "done" if done(j) else f"~{j.cost_s / 60:.1f} min"
+        print(f"  {j.label:<44} {state}")
+    if args.dry_run:
+        return 0
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "study.json").write_text(json.dumps({"command": " ".join(sys.argv), "tiny": args.tiny,
+                                                "date": time.strftime("%Y-%m-%d"), "base": BASE,
+                                                "jobs": [j.label for j in jobs]}, indent=1))
+    env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false",
+           "PYTHONPATH": str(ROOT)}
+    if args.tiny:  # compile fast (the tests' flags)
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0 "
+                            "--xla_cpu_use_fusion_emitters=false").strip()
+    t0 = time.time()
+    running: dict[subprocess.Popen, Job] = {}
+    failed: list[str] = []
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    while True:
+        now = time.time() - t0
+        for proc, job in list(running.items()):
+            if proc.poll() is not None:
+                del running[proc]
+                ok = proc.returncode == 0 and done(job)
+                print(f"[{now:6.0f} s] {'done' if ok else 'FAILED'}: {job.label}", flush=True)
+                if not ok:
+                    failed.append(job.label)
+            elif args.deadline and now > args.deadline:
+                proc.kill()
+        if args.deadline and now > args.deadline:
+            if running:
+                continue
+            print(f"deadline of {args.deadline:.0f} s reached; run again to continue")
+            break
+        pending = [j for j in jobs if not done(j) and j not in running.values() and j.label not in failed]
+        if not pending and not running:
+            break
+        for job in pending:
+            if len(running) >= args.parallel:
+                break
+            if not ready(job, jobs):
+                continue
+            job.out.parent.mkdir(parents=True, exist_ok=True)
+            print(f"[{now:6.0f} s] start: {job.label}", flush=True)
+            with open(logs / (job.label.replace(" ", "_") + ".log"), "w") as log:  # the child keeps it
+                proc = subprocess.Popen(job.argv, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+            running[proc] = job
+        if not running and pending and not any(ready(j, jobs) for j in pending):
+            print("jobs wait for a training run that failed: " + ", ".join(j.label for j in pending[:3]))
+            break
+        time.sleep(1.0)
+    print(f"finished in {time.time() - t0:.0f} s; {len(failed)} failed"
+          + (f" ({', '.join(failed)}; logs in {logs})" if failed else ""))
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
