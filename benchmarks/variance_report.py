@@ -1,0 +1,173 @@
+"""Render docs/variance.md's tables (and a figure per task) from a variance study's JSON.
+
+    python benchmarks/variance_report.py DIR                 # rewrite the block in docs/variance.md
+    python benchmarks/variance_report.py DIR --check         # exit 1 where the doc differs
+    python benchmarks/variance_report.py DIR --doc FILE --figures FOLDER
+
+``DIR`` is a `benchmarks/variance_study.py` folder: ``DIR/<task>/<stage>/<job>.json`` written by
+``stmax variance --json``. The block between ``<!-- variance:tables -->`` and ``<!-- /variance -->``
+is owned by this script. Per task and stage, one row per measured configuration (job and depth): the
+proposal group's figures (seed-aggregated, bootstrap 95% intervals) and, beside each, its ratio to
+the depth-0 configuration of the same stage (same seeds and batch keys; paired bootstrap intervals,
+recomputed from the Gram matrices the JSON keeps) and the paper's gamma^(2d).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import re
+import sys
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from stmax_mjx import variance  # noqa: E402
+
+DOC = ROOT / "docs" / "variance.md"
+STAGE_TITLES = {"init": "initial parameters", "r30": "checkpoints at 30% of the final return",
+                "r70": "checkpoints at 70% of the final return"}
+_BLOCK = re.compile(r"(<!-- variance:tables -->\n)(.*?)(<!-- /variance -->)", re.S)
+
+
+def fmt(x: float | None) -> str:
+    if x is None:
+        return "inf"
+    return f"{x:.3g}"
+
+
+def ci(v: dict, name: str) -> str:
+    lo, hi = v[f"{name}_ci"]
+    return f"{fmt(v[name])} [{fmt(lo)}, {fmt(hi)}]"
+
+
+def read(study: pathlib.Path) -> dict[str, dict[str, dict[str, dict]]]:
+    """``{task: {stage: {job: document}}}``."""
+    out: dict = {}
+    for path in sorted(study.glob("*/*/*.json")):
+        task, stage, job = path.parts[-3], path.parts[-2], path.stem
+        out.setdefault(task, {}).setdefault(stage, {})[job] = json.loads(path.read_text())
+    return out
+
+
+def stage_rows(docs: dict[str, dict], bootstrap: int = 1000) -> list[list[str]]:
+    base = next((c for d in docs.values() for c in d["configs"] if c["depth"] == 0), None)
+    rows = []
+    order = sorted(docs, key=lambda j: (not j.startswith("sweep"), j))
+    for job in order:
+        doc = docs[job]
+        for c in doc["configs"]:
+            v = c["groups"]["proposal"]
+            d = c["depth"]
+            g2 = doc["gamma"] ** (2 * d)
+            if base is not None and d > 0:
+                Kn, Kd = np.asarray(c["gram"]["proposal"]), np.asarray(base["gram"]["proposal"])
+                if Kn.shape == Kd.shape:
+                    idx = variance.bootstrap_indices(Kn.shape[0], Kn.shape[1], bootstrap)
+                    r = variance.ratio(Kn, Kd, idx)
+                    raw, nv = ci(r, "variance"), ci(r, "normalized_variance")
+                else:
+                    raw = nv = "(other seeds/batches)"
+            else:
+                raw = nv = ""
+            rows.append([job, str(d), ci(v, "variance"), raw, ci(v, "normalized_variance"), nv,
+                         f"{g2:.3f}" if d else "1", ci(v, "cosine")])
+    return rows
+
+
+def render(study: pathlib.Path, figures: pathlib.Path, write: bool = True) -> str:
+    data = read(study)
+    if not data:
+        raise SystemExit(f"variance_report: no study JSON under {study}/<task>/<stage>/")
+    meta = json.loads((study / "study.json").read_text()) if (study / "study.json").is_file() else {}
+    lines = []
+    any_doc = next(iter(next(iter(data.values())).values()))
+    first = next(iter(any_doc.values()))
+    lines.append(f"Card: {first['device']}; date {first['date']}; study command: "
+                 f"`{meta.get('command', '?')}`" + (" (**tiny size: a validation, not results**)"
+                                                    if meta.get("tiny") else "") + ".")
+    lines.append(f"Each measurement: {first['seeds']} seeds x {first['batches']} batches of "
+                 f"{first['num_envs']} envs x {first['num_steps']} steps, warm-up {first['warmup']}, "
+                 f"{first['bootstrap']} bootstrap replicates; gamma = {first['gamma']}. "
+                 "Group: the proposal phi. Intervals: bootstrap 95% over batches.")
+    lines.append("")
+    head = ["config", "depth", "variance tr Cov", "ratio to depth 0", "normalised variance",
+            "ratio to depth 0", "gamma^2d", "cosine"]
+    for task, stages in data.items():
+        for stage in ("init", "r30", "r70"):
+            if stage not in stages:
+                continue
+            docs = stages[stage]
+            src = next(iter(docs.values()))["source"]
+            where = "" if src.get("initial") else (
+                f" (checkpoint iterations per seed {src.get('iterations')}, returns "
+                f"{[round(x, 1) for x in src.get('returns', [])]} of final "
+                f"{[round(x, 1) for x in src.get('final_returns', [])]})")
+            lines.append(f"**{task}, {STAGE_TITLES.get(stage, stage)}**{where}")
+            lines.append("")
+            lines.append("| " + " | ".join(head) + " |")
+            lines.append("|" + "---|" * len(head))
+            lines += ["| " + " | ".join(r) + " |" for r in stage_rows(docs)]
+            lines.append("")
+        name = plot(task, stages, figures).name if write else f"variance-{task}.png"
+        lines.append(f"![{task}](figures/{name})")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot(task: str, stages: dict, folder: pathlib.Path) -> pathlib.Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for stage, docs in stages.items():
+        cfgs = [c for job in ("sweep", "sweep-w32") if job in docs for c in docs[job]["configs"]]
+        d = [c["depth"] for c in cfgs]
+        y = [c["groups"]["proposal"]["normalized_variance"] or np.nan for c in cfgs]
+        lo = [c["groups"]["proposal"]["normalized_variance_ci"][0] or np.nan for c in cfgs]
+        hi = [c["groups"]["proposal"]["normalized_variance_ci"][1] or np.nan for c in cfgs]
+        (line,) = ax.plot(d, y, marker="o", label=STAGE_TITLES.get(stage, stage))
+        ax.fill_between(d, lo, hi, color=line.get_color(), alpha=0.2, lw=0)
+    ax.set_yscale("log")
+    ax.set_xlabel("tree depth (4: max_width 32)")
+    ax.set_ylabel("normalised variance of the proposal gradient")
+    ax.set_title(task)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    folder.mkdir(parents=True, exist_ok=True)
+    out = folder / f"variance-{task}.png"
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("study", type=pathlib.Path, help="a variance_study.py --out folder")
+    p.add_argument("--doc", type=pathlib.Path, default=DOC)
+    p.add_argument("--figures", type=pathlib.Path, default=DOC.parent / "figures",
+                   help="folder of the per-task figures (written unless --check)")
+    p.add_argument("--check", action="store_true", help="exit 1 if the doc differs from the data")
+    args = p.parse_args(argv)
+    text = args.doc.read_text()
+    if not _BLOCK.search(text):
+        print(f"variance_report: {args.doc} has no <!-- variance:tables --> ... <!-- /variance --> block",
+              file=sys.stderr)
+        return 2
+    body = render(args.study, args.figures, write=not args.check)
+    new = _BLOCK.sub(lambda m: m.group(1) + body + "\n" + m.group(3), text)
+    if args.check:
+        return 0 if new == text else 1
+    args.doc.write_text(new)
+    print(f"variance_report: rewrote {args.doc}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
