@@ -210,3 +210,39 @@ def test_at_return_picks_first_checkpoint_per_seed(tmp_path):
     assert [p["final_return"] for p in picks] == [100, 100]
     with pytest.raises(variance.VarianceError, match="fraction"):
         variance.at_return_checkpoints(run, cfg, 1.5)
+
+
+# -- along training: the rows, their CSV and the plot -------------------------------------------------
+
+
+def test_variance_rows_logged_and_plotted(tmp_path):
+    """``{"kind": "variance"}`` rows go to metrics.jsonl and variance.csv (not the train CSV), and
+    `stmax plot` draws their proposal figure beside the return."""
+    from stmax_mjx import plot, train
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yaml").write_text(config.dump(config.load("cartpole-swingup", preset="cpu")))
+    log = train.MetricsLog(run)
+    ys = [4.0, 2.0, 1.0]
+    for i, y in enumerate(ys, start=1):
+        log.write({"kind": "train", "iteration": i, "env_steps": 100 * i, "time": i, "loss": 0.5})
+        log.write(train.eval_record(np.full((1, 2), 10.0 * i), "mean", i, 100 * i, float(i)))
+        log.write({"kind": "variance", "iteration": i, "env_steps": 100 * i, "time": float(i),
+                   "proposal/normalized_variance": y, "proposal/normalized_variance_ci": [y / 2, 2 * y]})
+    assert "normalized" not in (run / "metrics.csv").read_text()
+    assert (run / "variance.csv").read_text().count("\n") == 4
+    curve = plot.variance_curve(run)
+    np.testing.assert_array_equal(curve["y"], ys)
+    np.testing.assert_array_equal(curve["high"], [2 * y for y in ys])
+    out = plot.plot_runs([run], tmp_path / "c.png")
+    import matplotlib.image
+
+    assert matplotlib.image.imread(out).shape[1] > 1.5 * 120 * 7  # two panels: wider than one
+
+
+def test_variance_every_is_checked():
+    with pytest.raises(config.ConfigError, match="train.variance_every"):
+        config.from_dict({"train": {"variance_every": 3, "iterations_per_call": 2}})
+    with pytest.raises(config.ConfigError, match="train.variance_every"):
+        config.from_dict({"train": {"variance_every": -1}})
