@@ -83,10 +83,14 @@ def variance_curve(run_dir: pathlib.Path | str, x: str = "steps", group: str = "
     def num(v):
         return np.nan if v is None else float(v)
 
+    y = np.array([num(r[f"{group}/{figure}"]) for r in rows])
+    high = np.array([num(r[f"{group}/{figure}_ci"][1]) for r in rows])
+    # an unbounded interval (None: the resampled signal reached 0) is drawn to 10x the largest value
+    finite = np.r_[y, high][np.isfinite(np.r_[y, high])]
+    top = 10 * finite.max() if finite.size else 1.0
     return {"x": np.array([r["env_steps"] if x == "steps" else r["time"] for r in rows], np.float64),
-            "y": np.array([num(r[f"{group}/{figure}"]) for r in rows]),
-            "low": np.array([num(r[f"{group}/{figure}_ci"][0]) for r in rows]),
-            "high": np.array([num(r[f"{group}/{figure}_ci"][1]) for r in rows])}
+            "y": y, "low": np.array([num(r[f"{group}/{figure}_ci"][0]) for r in rows]),
+            "high": np.where(np.isnan(high), top, high)}
 
 
 def labels(run_dirs: Sequence[pathlib.Path]) -> list[str]:

@@ -258,8 +258,12 @@ def _per_seed_ratios(f: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def _interval(x: np.ndarray, level: float = 0.95) -> list[float]:
-    lo, hi = np.quantile(x, [(1 - level) / 2, (1 + level) / 2])  # inf sorts last
-    return [float(lo), float(hi)]
+    """Percentile interval; an infinite replicate (a ratio whose resampled signal is <= 0) counts as
+    larger than every finite one, and an end among them is inf (None in the JSON: unbounded)."""
+    big = np.finfo(np.float64).max
+    x = np.where(np.isnan(x), big, np.clip(x, -big, big))
+    lo, hi = np.quantile(x, [(1 - level) / 2, (1 + level) / 2], method="inverted_cdf")
+    return [float(v) if abs(v) < big else float("inf") for v in (lo, hi)]
 
 
 def _finite(x: float) -> float | None:
