@@ -64,7 +64,7 @@ def stage_rows(docs: dict[str, dict], bootstrap: int = 1000) -> list[list[str]]:
             d = c["depth"]
             g2 = doc["gamma"] ** (2 * d)
             if base is not None and d > 0:
-                Kn, Kd = np.asarray(c["gram"]["proposal"]), np.asarray(base["gram"]["proposal"])
+                Kn, Kd = variance.load_gram(c, "proposal"), variance.load_gram(base, "proposal")
                 if Kn.shape == Kd.shape:
                     idx = variance.bootstrap_indices(Kn.shape[0], Kn.shape[1], bootstrap)
                     r = variance.ratio(Kn, Kd, idx)

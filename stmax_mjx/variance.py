@@ -27,7 +27,8 @@ each with a percentile bootstrap 95% interval that resamples batches. The figure
 averages over pairs of distinct batches (``variance = mean_i |g_i|^2 - signal``), and a resample
 pairs only distinct batches (a batch drawn twice is not paired with itself), so that a resample's
 expected figure is the sample's own and the intervals are not shifted. Everything is
-computed from each seed's Gram matrix ``G G^T`` of the N batch gradients, which the JSON keeps, so
+computed from each seed's Gram matrix ``G G^T`` of the N batch gradients, which the JSON keeps
+(``gram``: rows of the (S, N, N) array of shape ``gram_shape``, 9 significant digits), so
 figures and paired ratios between configurations (`ratio`) can be recomputed from it. Over seeds
 (each seed its own parameters, vmapped), ``variance``, ``mean_sq_norm``, ``signal`` and ``cosine``
 are averaged and ``normalized_variance`` is the ratio of the averages (each seed's own is under
@@ -541,8 +542,16 @@ def measure_config(cfg: Config, src: Source, batches: int, *, warmup: int = 0,
         st = stats_from_gram(K, idx)
         st["params"] = int(g[group].shape[-1])
         out["groups"][group] = st
-        out["gram"][group] = K.tolist()
+        if group != "all" or len(m.groups) > 2:  # "all" of one group is that group
+            out["gram"][group] = [[float(f"{x:.9g}") for x in row] for row in K.reshape(-1, K.shape[-1])]
+            out["gram_shape"] = list(K.shape)
     return out
+
+
+def load_gram(result: dict[str, Any], group: str) -> np.ndarray:
+    """The (S, N, N) Gram matrices of one group of a configuration's JSON result."""
+    K = np.asarray(result["gram"][group], np.float64)
+    return K.reshape(result["gram_shape"]) if "gram_shape" in result else K
 
 
 def add_ratios(results: list[dict[str, Any]], gamma: float, bootstrap: int) -> None:
@@ -557,7 +566,7 @@ def add_ratios(results: list[dict[str, Any]], gamma: float, bootstrap: int) -> N
             continue
         r["ratio_to_depth0"] = {}
         for group in ("proposal",):
-            Kn, Kd = np.asarray(r["gram"][group]), np.asarray(base["gram"][group])
+            Kn, Kd = load_gram(r, group), load_gram(base, group)
             idx = bootstrap_indices(Kn.shape[0], Kn.shape[1], bootstrap)
             r["ratio_to_depth0"][group] = ratio(Kn, Kd, idx)
 
