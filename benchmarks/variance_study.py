@@ -24,7 +24,8 @@ return reached 30% / 70% of that seed's final return, ``--at-return``). The desi
 Each job is one ``stmax variance`` process writing ``DIR/<task>/<stage>/<job>.json`` (every figure and
 the Gram matrices, from which `benchmarks/variance_report.py` computes the ratios to depth 0 of the
 same stage); a job whose JSON exists is skipped (the study resumes). ``--parallel N`` runs N jobs
-side by side (training runs too); ``--deadline SECONDS`` starts no job after that many seconds and
+side by side (training runs too; ``--platform cpu``: on the CPU cores even where JAX sees a GPU);
+``--deadline SECONDS`` starts no job after that many seconds and
 stops running ones at it (their JSON is then missing, and the next call redoes them). The plan and an
 estimated cost are printed first.
 """
@@ -161,6 +162,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--train-set", nargs="+", metavar="KEY=VALUE", help="extra overrides of the runs")
     p.add_argument("--parallel", type=int, default=1, metavar="N", help="jobs side by side")
     p.add_argument("--deadline", type=float, metavar="SECONDS", help="stop after this many seconds")
+    p.add_argument("--platform", choices=["auto", "cpu"], default="auto",
+                   help="cpu: the jobs run on CPU cores (JAX_PLATFORMS=cpu) even where JAX sees a GPU")
     p.add_argument("--tiny", action="store_true", help="a few minutes' version, to validate")
     p.add_argument("--dry-run", action="store_true", help="print the plan and its cost only")
     args = p.parse_args(argv)
@@ -188,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
                                                 "jobs": [j.label for j in jobs]}, indent=1))
     env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false",
            "PYTHONPATH": str(ROOT)}
+    if args.platform == "cpu":
+        env["JAX_PLATFORMS"] = "cpu"
     if args.tiny:  # compile fast (the tests' flags)
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0 "
                             "--xla_cpu_use_fusion_emitters=false").strip()
