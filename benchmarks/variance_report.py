@@ -39,9 +39,11 @@ def fmt(x: float | None) -> str:
     return f"{x:.3g}"
 
 
-def ci(v: dict, name: str) -> str:
+def ci(v: dict, name: str, none: str = "inf") -> str:
+    """``x [lo, hi]``; ``none`` for a missing point (inf for a figure, n/a for a ratio)."""
     lo, hi = v[f"{name}_ci"]
-    return f"{fmt(v[name])} [{fmt(lo)}, {fmt(hi)}]"
+    point = fmt(v[name]) if v[name] is not None else none
+    return f"{point} [{fmt(lo)}, {fmt(hi)}]"
 
 
 def read(study: pathlib.Path) -> dict[str, dict[str, dict[str, dict]]]:
@@ -49,6 +51,8 @@ def read(study: pathlib.Path) -> dict[str, dict[str, dict[str, dict]]]:
     out: dict = {}
     for path in sorted(study.glob("*/*/*.json")):
         task, stage, job = path.parts[-3], path.parts[-2], path.stem
+        if task in ("runs", "logs"):
+            continue
         out.setdefault(task, {}).setdefault(stage, {})[job] = json.loads(path.read_text())
     return out
 
@@ -68,7 +72,7 @@ def stage_rows(docs: dict[str, dict], bootstrap: int = 1000) -> list[list[str]]:
                 if Kn.shape == Kd.shape:
                     idx = variance.bootstrap_indices(Kn.shape[0], Kn.shape[1], bootstrap)
                     r = variance.ratio(Kn, Kd, idx)
-                    raw, nv = ci(r, "variance"), ci(r, "normalized_variance")
+                    raw, nv = ci(r, "variance", "n/a"), ci(r, "normalized_variance", "n/a")
                 else:
                     raw = nv = "(other seeds/batches)"
             else:
@@ -124,16 +128,25 @@ def plot(task: str, stages: dict, folder: pathlib.Path) -> pathlib.Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    def num(x):
+        return np.nan if x is None else float(x)
+
     fig, ax = plt.subplots(figsize=(6, 4))
+    finite = []
     for stage, docs in stages.items():
         cfgs = [c for job in ("sweep", "sweep-w32") if job in docs for c in docs[job]["configs"]]
+        nv = [c["groups"]["proposal"] for c in cfgs]
         d = [c["depth"] for c in cfgs]
-        y = [c["groups"]["proposal"]["normalized_variance"] or np.nan for c in cfgs]
-        lo = [c["groups"]["proposal"]["normalized_variance_ci"][0] or np.nan for c in cfgs]
-        hi = [c["groups"]["proposal"]["normalized_variance_ci"][1] or np.nan for c in cfgs]
+        y = np.array([num(v["normalized_variance"]) for v in nv])
+        lo = np.array([num(v["normalized_variance_ci"][0]) for v in nv])
+        hi = np.array([num(v["normalized_variance_ci"][1]) for v in nv])
+        ok = np.r_[y, hi][np.isfinite(np.r_[y, hi])]
+        finite += list(ok)
+        hi = np.where(np.isnan(hi), 10 * ok.max() if ok.size else np.nan, hi)  # unbounded: drawn to 10x
         (line,) = ax.plot(d, y, marker="o", label=STAGE_TITLES.get(stage, stage))
         ax.fill_between(d, lo, hi, color=line.get_color(), alpha=0.2, lw=0)
-    ax.set_yscale("log")
+    if any(v > 0 for v in finite):
+        ax.set_yscale("log")
     ax.set_xlabel("tree depth (4: max_width 32)")
     ax.set_ylabel("normalised variance of the proposal gradient")
     ax.set_title(task)

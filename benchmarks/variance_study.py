@@ -16,10 +16,10 @@ return reached 30% / 70% of that seed's final return, ``--at-return``). The desi
 * ``sweep``: the default configuration (C-variant, value leaf, proposal behaviour, snis, beta fixed
   at 1: ``tree.learn_beta=false``, widths ``tree.branching=[8,2,2,2]`` cut to each depth) at depths
   0, 1, 2, 3, and ``sweep-w32``: depth 4 with ``tree.max_width=32``;
-* one factor at a time, each at depths 1 and 2: ``variant-E``, ``estimator-exact``, ``beta-learned``
-  (``tree.learn_beta=true``, beta from the run: its initial 1); and at depths 2 and 3 (a depth-1 tree
-  has no action below its root, so the behaviour changes nothing there): ``behaviour-uniform``,
-  ``behaviour-gaussian``.
+* one factor at a time, each at depths 1 and 2: ``estimator-exact``, ``beta-learned``
+  (``tree.learn_beta=true``, beta from the run: its initial 1); and at depths 2 and 3, where they
+  change the tree (at depth 1 each candidate has one leaf, so that E = C, and no action is drawn
+  below the root): ``variant-E``, ``behaviour-uniform``, ``behaviour-gaussian``.
 
 Each job is one ``stmax variance`` process writing ``DIR/<task>/<stage>/<job>.json`` (every figure and
 the Gram matrices, from which `benchmarks/variance_report.py` computes the ratios to depth 0 of the
@@ -50,7 +50,7 @@ BASE = ["tree.variant=C", "tree.leaf=value", "tree.behaviour=proposal", "tree.es
 JOBS = [
     ("sweep", (0, 1, 2, 3), []),
     ("sweep-w32", (4,), ["tree.max_width=32"]),
-    ("variant-E", (1, 2), ["tree.variant=E"]),
+    ("variant-E", (2, 3), ["tree.variant=E"]),
     ("estimator-exact", (1, 2), ["tree.estimator=exact"]),
     ("beta-learned", (1, 2), ["tree.learn_beta=true"]),
     ("behaviour-uniform", (2, 3), ["tree.behaviour=uniform"]),
@@ -63,7 +63,7 @@ TRAIN_SET = ["train.checkpoint_every=20", "eval.every=20", "train.keep_checkpoin
 TINY_TRAIN = ["train.total_env_steps=20480", "env.num_envs=32", "train.checkpoint_every=2",
               "eval.every=2", "train.iterations_per_call=1", "eval.num_envs=4",
               "train.keep_checkpoints=100000", "ppo.num_steps=16"]
-TINY_JOBS = [("sweep", (0, 1), []), ("variant-E", (1,), ["tree.variant=E"])]
+TINY_JOBS = [("sweep", (0, 1), []), ("estimator-exact", (1,), ["tree.estimator=exact"])]
 
 # Rough cost model (seconds), from this 2-core Intel Xeon: a process start, a compile per depth, and
 # task steps per second of a measurement (all seeds together) and of training.

@@ -289,6 +289,11 @@ def stats_from_gram(K: np.ndarray, idx: np.ndarray) -> dict[str, Any]:
     return out
 
 
+def _div(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ok = np.isfinite(a) & np.isfinite(b) & (b > 0)
+    return np.where(ok, a / np.where(ok, b, 1.0), np.nan)
+
+
 def ratio(K_num: np.ndarray, K_den: np.ndarray, idx: np.ndarray) -> dict[str, Any]:
     """Ratios of the seed-aggregated figures of two configurations measured with the same seeds
     and bootstrap indices (e.g. depth d over depth 0), with paired bootstrap 95% intervals."""
@@ -300,8 +305,9 @@ def ratio(K_num: np.ndarray, K_den: np.ndarray, idx: np.ndarray) -> dict[str, An
         pa, pb = _aggregate(_figures(K_num, one)), _aggregate(_figures(K_den, one))
         ba, bb = _aggregate(_figures(K_num, w)), _aggregate(_figures(K_den, w))
         for name in ("variance", "mean_sq_norm", "normalized_variance"):
-            out[name] = _finite(pa[name][0] / pb[name][0])
-            out[f"{name}_ci"] = [_finite(v) for v in _interval(ba[name] / bb[name])]
+            # a ratio of an unbounded figure (signal <= 0) is undefined: None, an end of inf
+            out[name] = _finite(_div(pa[name], pb[name])[0])
+            out[f"{name}_ci"] = [_finite(v) for v in _interval(_div(ba[name], bb[name]))]
     return out
 
 
@@ -635,7 +641,8 @@ def format_table(doc: dict[str, Any]) -> str:
             if group == "all" and len(r["groups"]) == 2:  # the same as the only other group
                 continue
             rat = r.get("ratio_to_depth0", {}).get(group)
-            nv = _fmt(rat["normalized_variance"]) if rat else ""
+            nv = (_fmt(rat["normalized_variance"]) if rat["normalized_variance"] is not None
+                  else "n/a") if rat else ""
             g2 = f"{r['gamma_2d']:.3f}" if rat else ""
             lines.append(f"{r['name']:<10} {group:<9} {v['params']:>6} {_ci(v, 'variance'):>28} "
                          f"{_fmt(v['mean_sq_norm']):>10} {_ci(v, 'normalized_variance'):>28} "

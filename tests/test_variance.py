@@ -246,3 +246,15 @@ def test_variance_every_is_checked():
         config.from_dict({"train": {"variance_every": 3, "iterations_per_call": 2}})
     with pytest.raises(config.ConfigError, match="train.variance_every"):
         config.from_dict({"train": {"variance_every": -1}})
+
+
+def test_ratio_of_scaled_gradients():
+    """Ratios between configurations: gradients x c give a variance ratio c^2 (its paired interval
+    the single point) and a normalised-variance ratio 1; an unbounded denominator gives None."""
+    K = variance.gram(gradients()[:3])
+    idx = variance.bootstrap_indices(3, BATCHES, 200)
+    r = variance.ratio(4.0 * K, K, idx)
+    assert r["variance"] == pytest.approx(4.0) and r["normalized_variance"] == pytest.approx(1.0)
+    np.testing.assert_allclose(r["variance_ci"], [4.0, 4.0], rtol=1e-9)
+    zero = np.zeros_like(K)  # zero gradients: no signal, an unbounded normalised variance
+    assert variance.ratio(K, zero, idx)["normalized_variance"] is None
