@@ -147,6 +147,8 @@ def plot(task: str, stages: dict, folder: pathlib.Path) -> pathlib.Path:
         ax.fill_between(d, lo, hi, color=line.get_color(), alpha=0.2, lw=0)
     if any(v > 0 for v in finite):
         ax.set_yscale("log")
+    ax.set_xticks(sorted({c["depth"] for docs in stages.values() for doc in docs.values()
+                          for c in doc["configs"]}))
     ax.set_xlabel("tree depth (4: max_width 32)")
     ax.set_ylabel("normalised variance of the proposal gradient")
     ax.set_title(task)
