@@ -127,7 +127,11 @@ def plan(args: argparse.Namespace) -> list[Job]:
             cost = TRAIN_COMPILE_S + seeds * train_steps / TRAIN_STEPS_PER_S
             jobs.append(Job("train", task, run / "summary.json", argv, cost, label=f"train {task}"))
         for stage, frac in stages.items():
+            if args.stages and stage not in args.stages:
+                continue
             for name, depths, overrides in jobs_def:
+                if args.jobs and name not in args.jobs:
+                    continue
                 path = out / task / stage / f"{name}.json"
                 src = (["--task", task, "--preset", "cpu", "--set", f"train.num_seeds={seeds}", *size]
                        if frac is None else [str(run), "--at-return", str(frac), "--set"])
@@ -164,11 +168,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--deadline", type=float, metavar="SECONDS", help="stop after this many seconds")
     p.add_argument("--platform", choices=["auto", "cpu"], default="auto",
                    help="cpu: the jobs run on CPU cores (JAX_PLATFORMS=cpu) even where JAX sees a GPU")
+    p.add_argument("--jobs", nargs="+", metavar="JOB",
+                   help=f"only these jobs ({', '.join(j[0] for j in JOBS)})")
+    p.add_argument("--stages", nargs="+", choices=list(STAGES), help="only these stages")
+    p.add_argument("--compile-cache", metavar="DIR",
+                   help="JAX's persistent compilation cache for the jobs (a job's stages then compile once)")
+    p.add_argument("--fast-compile", action="store_true",
+                   help="XLA:CPU at -O0 with the loop emitters (the tests' flags): compiles about 2x faster, "
+                        "runs about 1.3x slower, same float32 arithmetic")
     p.add_argument("--tiny", action="store_true", help="a few minutes' version, to validate")
     p.add_argument("--dry-run", action="store_true", help="print the plan and its cost only")
     args = p.parse_args(argv)
     if args.parallel < 1:
         p.error("--parallel must be >= 1")
+    unknown = sorted(set(args.jobs or []) - {j[0] for j in JOBS})
+    if unknown:
+        p.error(f"--jobs: no job {unknown[0]!r}; jobs: {', '.join(j[0] for j in JOBS)}")
     for item in args.runs or []:
         task, _, run = item.partition("=")
         if task not in TASKS or not (pathlib.Path(run) / "config.yaml").is_file():
@@ -193,7 +208,9 @@ def main(argv: list[str] | None = None) -> int:
            "PYTHONPATH": str(ROOT)}
     if args.platform == "cpu":
         env["JAX_PLATFORMS"] = "cpu"
-    if args.tiny:  # compile fast (the tests' flags)
+    if args.compile_cache:
+        env["JAX_COMPILATION_CACHE_DIR"] = str(pathlib.Path(args.compile_cache).resolve())
+    if args.tiny or args.fast_compile:  # compile fast (the tests' flags)
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0 "
                             "--xla_cpu_use_fusion_emitters=false").strip()
     t0 = time.time()
