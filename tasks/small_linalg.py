@@ -19,9 +19,14 @@ On the CPU the same lowerings are on by default, for another reason: jaxlib's LA
 (``lapack_spotrf_ffi``) splits a large batch over XLA's intra-op thread pool (``ParallelBatchMap``)
 and waits for the pieces from inside that pool. When XLA runs two such factorisations at once on a
 2-thread pool (a 2-core machine), both threads wait and the process hangs (e.g. a depth-2 tree of
-cheetah-run with 5 seeds of the CPU preset: both ``tf_XLAEigen`` threads in
-``CholeskyFactorization`` -> ``ParallelBatchMap`` -> ``BlockingCounter::Wait``). Without a LAPACK
-call there is nothing to wait on.
+cheetah-run with 5 seeds of the CPU preset, or humanoid's task step at batch 64: both
+``tf_XLAEigen`` threads in ``CholeskyFactorization`` -> ``ParallelBatchMap`` ->
+``BlockingCounter::Wait``). Without a LAPACK call there is nothing to wait on. Real matrices wider
+than `MAX_SIZE` (swimmer15: 17 degrees of freedom, humanoid: 27) therefore get the same algorithms
+as loops on the CPU (`cholesky_loop`, `triangular_solve_loop`: one ``lax.fori_loop`` step per
+column or row, vectorised over the batch and the row), whose compile time does not grow with the
+size as the unrolled code's does (it grows with the cube of the size). Complex matrices keep JAX's
+lowering.
 
 Nothing is installed on import. `install_from_env` is called explicitly where MJX physics is
 compiled: the ``stmax`` command (`stmax_mjx.cli.main`), `stmax_mjx.train.Trainer`,
@@ -94,16 +99,67 @@ def triangular_solve(a: jnp.ndarray, b: jnp.ndarray, *, left_side: bool, lower: 
     return jnp.stack(x, axis=-2)
 
 
-def _rule(impl, fallback, operand_index: int):
+def cholesky_loop(a: jnp.ndarray) -> jnp.ndarray:
+    """`cholesky` as a loop over the columns (``lax.fori_loop``; the compiled code does not grow with
+    the size): column j from the columns before it, as in `cholesky`."""
+    from jax import lax
+
+    n = a.shape[-1]
+    rows = jnp.arange(n)
+
+    def column(j, carry):
+        L, ok = carry
+        lj = L[..., j, :]  # row j: its entries left of the diagonal, zeros from the diagonal on
+        s = a[..., j, j] - jnp.sum(lj * lj, axis=-1)
+        ok = ok & (s > 0)
+        d = jnp.sqrt(jnp.maximum(s, 0))
+        below = (a[..., :, j] - jnp.einsum("...ik,...k->...i", L, lj)) / d[..., None]
+        col = jnp.where(rows > j, below, jnp.where(rows == j, d[..., None], 0))
+        return L.at[..., :, j].set(col), ok
+
+    L, ok = lax.fori_loop(0, n, column, (jnp.zeros_like(a), jnp.ones(a.shape[:-2], bool)))
+    return jnp.where(ok[..., None, None], L, jnp.nan)
+
+
+def triangular_solve_loop(a: jnp.ndarray, b: jnp.ndarray, *, left_side: bool, lower: bool,
+                          transpose_a: bool, conjugate_a: bool, unit_diagonal: bool) -> jnp.ndarray:
+    """`triangular_solve` as a loop over the rows of the solution (``lax.fori_loop``)."""
+    from jax import lax
+
+    del conjugate_a  # real
+    if not left_side:  # X op(a) = b  <=>  op(a)^T X^T = b^T
+        x = triangular_solve_loop(a, jnp.swapaxes(b, -1, -2), left_side=True, lower=lower,
+                                  transpose_a=not transpose_a, conjugate_a=False,
+                                  unit_diagonal=unit_diagonal)
+        return jnp.swapaxes(x, -1, -2)
+    n = a.shape[-1]
+    tri = jnp.tril(a) if lower else jnp.triu(a)  # only the named triangle is read
+    op = jnp.swapaxes(tri, -1, -2) if transpose_a else tri
+    off = jnp.where(jnp.eye(n, dtype=bool), 0, op)
+    diag = jnp.diagonal(op, axis1=-2, axis2=-1)
+    forward = lower != transpose_a  # op(a) is lower triangular
+
+    def row(k, x):
+        i = k if forward else n - 1 - k
+        r = b[..., i, :] - jnp.einsum("...j,...jc->...c", off[..., i, :], x)  # rows not yet solved are 0
+        return x.at[..., i, :].set(r if unit_diagonal else r / diag[..., i][..., None])
+
+    return lax.fori_loop(0, n, row, jnp.zeros(b.shape, jnp.result_type(a, b)))
+
+
+def _rule(impl, loop_impl, fallback, operand_index: int, platform: str):
     from jax.interpreters import mlir
 
     lowered = mlir.lower_fun(impl, multiple_results=False)
+    lowered_loop = mlir.lower_fun(loop_impl, multiple_results=False)
 
     def rule(ctx, *args, **params):
         aval = ctx.avals_in[operand_index]
-        small = aval.shape[-1] <= MAX_SIZE and jnp.issubdtype(aval.dtype, jnp.floating)
-        if small:
-            return lowered(ctx, *args, **params)
+        if jnp.issubdtype(aval.dtype, jnp.floating):
+            if aval.shape[-1] <= MAX_SIZE:
+                return lowered(ctx, *args, **params)
+            if platform == "cpu":  # no LAPACK call on the CPU (see the module docstring)
+                return lowered_loop(ctx, *args, **params)
         return fallback(ctx, *args, **params)
 
     return rule
@@ -121,8 +177,9 @@ def install(platform: str = "cuda") -> bool:
         common = mlir_internal._lowerings
     except AttributeError:  # a JAX that keeps its lowering rules elsewhere
         return False
-    for prim, impl, index in ((linalg.cholesky_p, lambda x: cholesky(x), 0),
-                              (linalg.triangular_solve_p, triangular_solve, 0)):
+    for prim, impl, loop_impl, index in (
+            (linalg.cholesky_p, lambda x: cholesky(x), lambda x: cholesky_loop(x), 0),
+            (linalg.triangular_solve_p, triangular_solve, triangular_solve_loop, 0)):
         if (platform, prim) in _installed:
             continue
         entry = table.get(prim) or common.get(prim)
@@ -130,7 +187,8 @@ def install(platform: str = "cuda") -> bool:
             return False
         _installed[(platform, prim)] = entry
         try:
-            mlir.register_lowering(prim, _rule(impl, entry.rule, index), platform=platform)
+            mlir.register_lowering(prim, _rule(impl, loop_impl, entry.rule, index, platform),
+                                   platform=platform)
         except NotImplementedError:  # platform unknown to this jaxlib
             del _installed[(platform, prim)]
             return False
