@@ -146,6 +146,9 @@ class TreeConfig:
     """Train log beta through the policy loss (else it stays at beta_init)."""
     candidate_ent_coef: float = 0.0
     """Entropy bonus coefficient of the distribution over candidates."""
+    distill_coef: float = 0.0
+    """Weight of the distillation loss: the cross-entropy -sum_k p_k log pi_phi(a_k|s) that moves the
+    proposal towards the tree's acting-time distribution p over its root candidates (0: off)."""
     leaf_hidden: tuple[int, ...] = (256, 256)
     """Hidden sizes of the learned leaf head (leaf: learned)."""
     memory_budget_gb: float = 16.0
@@ -434,12 +437,14 @@ def validate(cfg: Config) -> None:
                               "density; use tree.estimator=snis or tree.mean_candidate=false")
         if t.candidate_ent_coef < 0:
             raise ConfigError(f"tree.candidate_ent_coef: must be >= 0, got {t.candidate_ent_coef}")
+        if t.distill_coef < 0:
+            raise ConfigError(f"tree.distill_coef: must be >= 0, got {t.distill_coef}")
         check_tree_memory(cfg)
 
 
 def tree_memory_bytes(cfg: Config) -> int:
     """Bytes the tree adds to one iteration, all seeds: the stored context, E x T x (leaves x
-    (obs + 3) + candidates x (2 A + 1)) float32 values, plus the physics data of the widest level
+    (obs + 3) + candidates x (2 A + 2)) float32 values, plus the physics data of the widest level
     while a tree is expanded (E x max width x one MJX data)."""
     import jax
 
@@ -448,7 +453,7 @@ def tree_memory_bytes(cfg: Config) -> int:
     task = tasks.load(cfg.task)
     obs, act = task.obs_size, task.action_size
     shape = TreeShape(cfg.tree.shape_branching(), max_width=cfg.tree.max_width)
-    per_decision = shape.num_leaves * (obs + 3) + shape.num_candidates * (2 * act + 1)
+    per_decision = shape.num_leaves * (obs + 3) + shape.num_candidates * (2 * act + 2)
     widest = max(w * b for w, b in zip((1, *shape.widths()), shape.branching, strict=False))
     # shapes only: tracing the reset costs no physics (an eager reset of cheetah settles 200 steps)
     data = jax.eval_shape(task.reset, jax.random.key(0)).data

@@ -18,9 +18,9 @@ their arguments (jit and vmap them):
 ``act`` takes raw observations (E, D) and normalises them with the run's ``stats``; ``state`` is the
 task `State` batch they came from (the tree expands from it; ``needs_state`` says whether a policy
 reads it, the Gaussian policy does not). ``Act.record`` is the pytree that `terms` reads back in the
-loss (``{"u"}``: the pre-squash action; ``{"tree", "choice"}``: the tree context and the chosen
-candidate); ``Act.extras`` are per-step statistics that evaluation averages and the recorder stores.
-`terms` and `value` take normalised observations.
+loss (``{"u"}``: the pre-squash action; ``{"tree", "choice", "logits"}``: the tree context, the
+chosen candidate and the acting-time SoftTreeMax logits); ``Act.extras`` are per-step statistics
+that evaluation averages and the recorder stores. `terms` and `value` take normalised observations.
 """
 
 from __future__ import annotations
@@ -71,7 +71,8 @@ class Terms:
     Attributes:
       log_prob: (B,) or (B, P) log-probability of each stored decision (as `Act.log_prob`).
       entropy: () mean entropy of the Gaussian proposal (weighted by ``ppo.ent_coef``).
-      bonus: () the policy's own weighted bonus, subtracted from the loss (0 for the Gaussian).
+      bonus: () the policy's own weighted bonus, subtracted from the loss (0 for the Gaussian; the
+        tree's candidate entropy bonus minus its weighted distillation loss).
       metrics: the policy's own metrics (logged with the loss's).
     """
 
@@ -268,8 +269,8 @@ class TreePolicy(BasePolicy):
                   "tree_edges": jnp.full(batch, steps, jnp.float32),
                   "physics_steps": jnp.full(batch, steps * self.task.n_substeps, jnp.float32)}
         logp, _ = self.estimator(logits, tree.log_prob, tree.log_prob, choice)
-        return Act(action=action, record={"tree": tree, "choice": choice}, log_prob=logp,
-                   extras=extras, next_state=nxt)
+        return Act(action=action, record={"tree": tree, "choice": choice, "logits": logits},
+                   log_prob=logp, extras=extras, next_state=nxt)
 
     def act_eval(self, params, stats, obs, state, key, which) -> jax.Array:
         """One tree per env, acting by ``train_eval_modes[which]``: the weighted mean, a sample, or
@@ -286,14 +287,20 @@ class TreePolicy(BasePolicy):
         mean, std = self.proposal(params, obs)
         proposal = networks.log_prob(tree.u, mean[:, None], std[:, None], self.action_low,
                                      self.action_high)  # (B, K)
+        density = proposal
         if self.cfg.tree.mean_candidate:  # candidate 1 was not sampled: no density correction
             proposal = proposal.at[:, 0].set(tree.log_prob[:, 0])
         logp, dist = self.estimator(self.logits(params, tree), proposal, tree.log_prob, record["choice"])
         cand_entropy = jnp.mean(softtreemax.entropy(dist))
+        distill = distill_loss(record["logits"], density)
+        bonus = self.cfg.tree.candidate_ent_coef * cand_entropy
+        if self.cfg.tree.distill_coef:  # at 0 the loss does not read the stored logits at all
+            bonus = bonus - self.cfg.tree.distill_coef * distill
         return Terms(log_prob=logp,
                      entropy=jnp.mean(networks.gaussian_entropy(std)),
-                     bonus=self.cfg.tree.candidate_ent_coef * cand_entropy,
-                     metrics={"candidate_entropy": cand_entropy, "beta": self.beta(params)})
+                     bonus=bonus,
+                     metrics={"candidate_entropy": cand_entropy, "beta": self.beta(params),
+                              "distill_loss": distill})
 
     @property
     def task_steps_per_decision(self) -> int:
@@ -312,6 +319,14 @@ class TreePolicy(BasePolicy):
                          "edges": self.shape.edges, "leaves": self.shape.num_leaves,
                          "physics_steps_per_decision": self.task_steps_per_decision
                          * self.task.n_substeps}}
+
+
+def distill_loss(acting_logits: jax.Array, log_density: jax.Array) -> jax.Array:
+    """``mean_b -sum_k p_bk log pi_phi(a_bk|s_b)``: the cross-entropy of the proposal's log-densities
+    (B, K) at the root candidates under the tree's acting-time distribution ``p = softmax(logits)``
+    (B, K), a fixed target (no gradient flows into ``p``)."""
+    p = jax.lax.stop_gradient(jax.nn.softmax(acting_logits, axis=-1))
+    return -jnp.mean(jnp.sum(p * log_density, axis=-1))
 
 
 def make(cfg: Config, task: Any) -> BasePolicy:
