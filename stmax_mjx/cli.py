@@ -91,6 +91,18 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from stmax_mjx import evaluate, exported
+
+    out = exported.check_out(args.out, args.force)  # before loading anything
+    policy = evaluate.load_policy(args.run_dir, args.checkpoint, args.seed_index, tree_free=True)
+    path = evaluate.export_policy(policy, out, args.force)
+    alone = f", the proposal alone of a depth-{policy.depth} tree run" if policy.depth else ""
+    print(f"exported {policy.task.name} (checkpoint {policy.iteration}, {policy.env_steps} env steps, "
+          f"seed {policy.seed_index}{alone}) -> {path}")
+    return 0
+
+
 def _cmd_record(args: argparse.Namespace) -> int:
     import pathlib
 
@@ -198,6 +210,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_record)
 
+    p = sub.add_parser("export", help="write a run's tree-free policy to one file "
+                                      "(stmax_mjx.exported.load reads it)")
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory written by `stmax train`")
+    p.add_argument("--out", required=True, metavar="FILE",
+                   help="the policy file (.npz; refused if it exists, unless --force)")
+    p.add_argument("--checkpoint", type=int, metavar="ITER",
+                   help="iteration of the checkpoint (default: the newest)")
+    p.add_argument("--seed-index", type=int, default=0, metavar="I",
+                   help="which of the run's seeds (default 0)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing FILE")
+    p.set_defaults(func=_cmd_export)
+
     p = sub.add_parser("plot", help="learning curves of runs, or the rewards of a recording")
     p.add_argument("run_dirs", nargs="*", metavar="RUN_DIR", help="run directories to compare")
     p.add_argument("--recording", metavar="DIR", help="plot a recording of `stmax record` instead")
@@ -213,6 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from stmax_mjx.checkpoint import CheckpointError
     from stmax_mjx.config import ConfigError
+    from stmax_mjx.exported import ExportError
     from stmax_mjx.train import RunError
     from tasks import UnknownTaskError, small_linalg
 
@@ -221,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
     small_linalg.install_from_env()  # before any task step is lowered (see tasks/small_linalg.py)
     try:
         return args.func(args)
-    except (UsageError, ConfigError, RunError, CheckpointError, UnknownTaskError) as e:
+    except (UsageError, ConfigError, RunError, CheckpointError, UnknownTaskError, ExportError) as e:
         print(f"stmax {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

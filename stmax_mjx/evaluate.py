@@ -180,6 +180,35 @@ def load_policy(run_dir: pathlib.Path | str, checkpoint: int | None = None,
                   seed_index=seed_index, meta=meta, tree_free=tree_free)
 
 
+def export_policy(policy: Policy, out: pathlib.Path | str, force: bool = False) -> pathlib.Path:
+    """Write ``policy``'s proposal (observation normaliser, actor, action box, task) to one file
+    that `stmax_mjx.exported.load` turns into a controller without the run (``stmax export``).
+    The file acts as ``stmax eval --policy proposal`` does, whatever the run's depth."""
+    from stmax_mjx import exported, networks, normalize
+
+    net = policy.cfg.network
+    actor = policy.params["net"]["actor"]["params"]
+    layers = len(net.policy_hidden) + 1
+    arrays = {"obs_mean": policy.params["obs_stats"].mean, "obs_var": policy.params["obs_stats"].var,
+              "action_low": policy.task.action_low, "action_high": policy.task.action_high}
+    for i in range(layers):
+        dense = actor["MLP_0"][f"Dense_{i}"]
+        arrays[f"layer{i}/kernel"], arrays[f"layer{i}/bias"] = dense["kernel"], dense["bias"]
+    if not net.state_dependent_std:
+        arrays["std_param"] = actor["std_param"]
+    header = {"task": policy.task.name, "obs_size": policy.task.obs_size,
+              "action_size": policy.task.action_size, "activation": net.activation,
+              "layers": layers, "state_dependent_std": net.state_dependent_std,
+              "min_std": net.min_std, "std_offset": networks.std_offset(net.init_log_std, net.min_std),
+              "normalize_obs": policy.cfg.ppo.normalize_obs, "obs_clip": normalize.CLIP,
+              "obs_eps": normalize.EPS,
+              "run_dir": str(policy.run_dir), "checkpoint": str(policy.checkpoint),
+              "iteration": policy.iteration, "env_steps": policy.env_steps,
+              "seed_index": policy.seed_index, "depth": policy.depth}
+    arrays = {k: np.asarray(jax.device_get(v), np.float32) for k, v in arrays.items()}
+    return exported.save(out, header, arrays, force)
+
+
 def check_episodes(episodes: int) -> None:
     if episodes < 1:
         raise EvalError(f"--episodes {episodes}: must be >= 1")
@@ -361,4 +390,5 @@ def format_result(r: dict[str, Any]) -> str:
 
 
 __all__ = ["BACKENDS", "MODES", "EvalError", "Policy", "evaluate",
-           "evaluate_dm_control", "evaluate_mjx", "format_result", "load_policy", "rollout_fn"]
+           "evaluate_dm_control", "evaluate_mjx", "export_policy", "format_result", "load_policy",
+           "rollout_fn"]

@@ -34,6 +34,12 @@ class MLP(nn.Module):
             self.out_scale, "fan_in", "uniform"))(x)
 
 
+def std_offset(init_log_std: float, min_std: float) -> float:
+    """``softplus^{-1}(exp(init_log_std) - min_std)``, added to the actor's raw std output: the
+    initial std is ``exp(init_log_std)``."""
+    return float(np.log(np.expm1(max(np.exp(init_log_std) - min_std, 1e-6))))
+
+
 class Actor(nn.Module):
     """obs (..., D) -> (mean, std) of the pre-squash Gaussian, each (..., A)."""
 
@@ -46,8 +52,7 @@ class Actor(nn.Module):
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        # softplus^{-1}(exp(init_log_std) - min_std): the initial std is exp(init_log_std).
-        offset = float(np.log(np.expm1(max(np.exp(self.init_log_std) - self.min_std, 1e-6))))
+        offset = std_offset(self.init_log_std, self.min_std)
         if self.state_dependent_std:
             out = MLP(self.hidden, 2 * self.action_size, self.activation, out_scale=0.01)(obs)
             mean, raw = jnp.split(out, 2, axis=-1)

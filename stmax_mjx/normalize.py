@@ -6,6 +6,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+# ``normalize``'s clip and variance floor (`stmax_mjx.exported` files carry them).
+CLIP, EPS = 10.0, 1e-8
+
 
 @struct.dataclass
 class RunningStats:
@@ -38,6 +41,6 @@ class RunningStats:
         m2 = self.var * self.count + var_b * n + delta**2 * self.count * n / total
         return RunningStats(total, mean, m2 / total)
 
-    def normalize(self, x: jax.Array, clip: float = 10.0) -> jax.Array:
-        """``clip((x - mean) / sqrt(var + 1e-8), -clip, clip)``."""
-        return jnp.clip((x - self.mean) / jnp.sqrt(self.var + 1e-8), -clip, clip)
+    def normalize(self, x: jax.Array, clip: float = CLIP) -> jax.Array:
+        """``clip((x - mean) / sqrt(var + EPS), -clip, clip)``."""
+        return jnp.clip((x - self.mean) / jnp.sqrt(self.var + EPS), -clip, clip)
