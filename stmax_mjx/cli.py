@@ -150,8 +150,9 @@ def _add_policy_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed-index", type=int, default=0, metavar="I",
                    help="which of the run's seeds (default 0)")
     p.add_argument("--mode", choices=["sample", "mean", "argmax"], default="mean",
-                   help="sample: the stochastic policy; mean: the squashed Gaussian mean; argmax: "
-                        "SoftTreeMax's most likely candidate (= mean for depth-0 policies)")
+                   help="sample: the stochastic policy; mean: deterministic (the squashed Gaussian "
+                        "mean; a tree: the probability-weighted mean of its candidates); argmax: "
+                        "SoftTreeMax's most likely candidate (= mean for a Gaussian)")
     p.add_argument("--seed", type=int, default=0, help="seed of the episodes' randomness")
     p.add_argument("--policy", choices=["run", "proposal"], default="run",
                    help="run: the run's own policy (the tree at depth > 0); proposal: the proposal "
@@ -190,9 +191,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=16, metavar="N", help="episodes (default 16)")
     p.add_argument("--backend", choices=["mjx", "dm_control"], default="mjx",
                    help="mjx: all episodes at once on MJX; dm_control: dm-control's own environment "
-                        "(C MuJoCo), one step at a time (a tree policy then expands its tree on MJX "
-                        "from dm-control's state, mirrored at every step; --policy proposal needs "
-                        "no MJX state)")
+                        "(C MuJoCo), one step at a time. A tree run's tree still runs on MJX: at "
+                        "every step dm-control's physics is mirrored into an MJX state, the tree "
+                        "expands from it, and the chosen action steps dm-control; --policy proposal "
+                        "runs in dm-control alone, with no MJX state")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=_cmd_eval)
 

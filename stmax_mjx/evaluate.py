@@ -44,6 +44,13 @@ from tasks import small_linalg
 MODES = policies.MODES
 BACKENDS = ("mjx", "dm_control")
 
+TREE_NEEDS_STATE = ("a SoftTreeMax policy expands its tree on MJX and needs the task's MJX State (the "
+                    "dm_control backend mirrors dm-control's physics into one at every step, "
+                    "Task.state_from_dm_control); --policy proposal acts from the observation alone")
+# What the dm_control backend does for a tree run, in its results.
+DM_CONTROL_TREE = ("the tree is expanded on MJX from dm-control's physics, mirrored into an MJX State "
+                   "at every step; the executed action steps dm-control")
+
 # Compiled functions, shared by every policy of one config: {(cfg, what, mode, ...): jitted fn}.
 _COMPILED: dict[tuple, Callable] = {}
 
@@ -122,7 +129,7 @@ class Policy:
         def act(params: Any, obs: jax.Array, key: jax.Array, state: Any = None
                 ) -> tuple[jax.Array, dict[str, jax.Array]]:
             if model.needs_state and state is None:
-                raise EvalError("a SoftTreeMax policy needs the task state to expand its tree")
+                raise EvalError(TREE_NEEDS_STATE)
             single = obs.ndim == 1
             if single:
                 obs = obs[None]
@@ -356,6 +363,7 @@ def evaluate_dm_control(policy: Policy, episodes: int = 2, mode: str = "mean", s
     wall = time.perf_counter() - t0
     result = {"backend": "dm_control", **policy.describe(), "mode": ran, "mode_requested": mode,
               "note": note, "seed": seed, "episodes": episodes,
+              **({"tree_expansion": DM_CONTROL_TREE} if policy.needs_state else {}),
               "episode_length": policy.task.episode_length, **_stats(np.asarray(returns)),
               "lengths": lengths, "wall_time_s": wall}
     if stats and stats[0]:
@@ -380,6 +388,8 @@ def format_result(r: dict[str, Any]) -> str:
              f"mode {r['mode']}, {r['episodes']} episode(s) of up to {r['episode_length']} steps"]
     if r.get("note"):
         lines.append(f"note: {r['note']}")
+    if r.get("tree_expansion"):
+        lines.append(f"tree: {r['tree_expansion']}")
     lines.append(f"return {r['return_mean']:.2f} +- {r['return_std']:.2f} "
                  f"(min {r['return_min']:.2f}, max {r['return_max']:.2f})")
     lines.append("episodes: " + " ".join(f"{x:.2f}" for x in r["returns"]))

@@ -77,3 +77,15 @@ def test_proposal_alone_in_dm_control_and_the_cli(tree_dir, capsys):
         cli.main(["eval", str(tree_dir), "--policy", "tree"])
     assert "--policy: invalid choice: 'tree'" in capsys.readouterr().err
 
+
+
+def test_a_tree_without_its_mjx_state_says_what_the_dm_control_backend_does(tree_dir):
+    tree = evaluate.load_policy(tree_dir)
+    act = tree.act_fn("mean")
+    with pytest.raises(evaluate.EvalError, match="dm_control backend mirrors dm-control's physics"):
+        act(tree.params, np.zeros(tree.task.obs_size, np.float32), jax.random.key(0))
+    result = {"task": "t", "depth": 1, "iteration": 0, "env_steps": 0, "seed_index": 0,
+              "backend": "dm_control", "mode": "mean", "episodes": 1, "episode_length": 2,
+              "return_mean": 1.0, "return_std": 0.0, "return_min": 1.0, "return_max": 1.0,
+              "returns": [1.0], "wall_time_s": 0.0, "tree_expansion": evaluate.DM_CONTROL_TREE}
+    assert "tree: the tree is expanded on MJX" in evaluate.format_result(result)
