@@ -2,6 +2,7 @@
 
     python benchmarks/gpu_plan.py estimators --runs benchmarks/results/gpu/plan-estimators \\
         --pack $OUT/plan.tar.gz --deadline 540 --parallel 6
+    python benchmarks/gpu_plan.py distill --runs /tmp/d --steps 2048 --seeds 1   # a quick check
 
 A plan is a named list of jobs (`PLANS`), each one `benchmarks/learning.py` command with its own
 output folder ``RUNS/<job>``. Up to ``--parallel`` jobs run at once (they share the device: small
@@ -9,7 +10,8 @@ runs leave it mostly idle one at a time); at ``--deadline`` seconds the jobs sti
 interrupted. Every job folder then gets ``learning.py --report`` (its table and ``learning.json``,
 cut runs included), and ``--pack`` writes ``RUNS`` into one ``.tar.gz`` (a device returns few
 files). Running the plan again with the unpacked folder in place goes on where it stopped:
-`learning.py` reuses complete runs and resumes cut ones from their last checkpoint.
+`learning.py` reuses complete runs and resumes cut ones from their last checkpoint. ``--steps``
+and ``--seeds`` replace every job's (a quick check of a plan; its runs are not the plan's).
 """
 
 from __future__ import annotations
@@ -27,6 +29,30 @@ import time
 HERE = pathlib.Path(__file__).resolve().parent
 CART = ["cartpole-swingup", "--preset", "cpu", "--seeds", "5", "--steps", "150000"]
 PEND = ["pendulum-swingup", "--preset", "cpu", "--seeds", "5", "--steps", "600000"]
+
+CHEETAH = ["cheetah-run", "--preset", "cpu", "--seeds", "5", "--steps", "120000"]
+# Distillation (tree.distill_coef): its coefficients, and per task the CPU benchmark's best depth
+# (docs/benchmarks.md, "CPU, learning by depth"; cheetah-run's depth 3 costs 2x its depth 2), with
+# the evaluation period of that benchmark.
+DISTILL_COEFS = (0.1, 1.0)
+DISTILL_TASKS = ((CART, 3, 20), (PEND, 2, 40), (CHEETAH, 2, 20))
+
+
+def _distill_jobs() -> list[tuple[str, list[str]]]:
+    """Per task: depth 0, depth 1 (K = 8) and the best depth (widths 8, 2, 2) without distillation,
+    then depths 1 and best with each coefficient; every run evaluates mean, sample and (trees)
+    proposal at the same env steps."""
+    jobs = []
+    for c in (None, *DISTILL_COEFS):
+        for base, best, every in DISTILL_TASKS:
+            name = base[0].split("-")[0]
+            depths = "0,1," + str(best) if c is None else f"1,{best}"
+            extra = [] if c is None else [f"tree.distill_coef={c:g}"]
+            jobs.append((f"{name}-{'base' if c is None else f'distill{c:g}'}",
+                         [*base, "--depths", depths, "--branching", "8,2,2",
+                          "--set", f"eval.every={every}", *extra]))
+    return jobs
+
 
 # name -> [(job, learning.py arguments)], in priority order.
 PLANS: dict[str, list[tuple[str, list[str]]]] = {
@@ -49,12 +75,26 @@ PLANS: dict[str, list[tuple[str, list[str]]]] = {
           for task, n in (("cartpole-swingup", 3_000_000), ("pendulum-swingup", 4_000_000),
                           ("cheetah-run", 2_000_000)) for est in ("snis", "exact")],
     ],
+    "distill": _distill_jobs(),  # docs/benchmarks.md, "Distillation and the tree-free policy"
     "smoke": [  # a few seconds on a CPU: checks the plan machinery
         ("tiny", ["pendulum-swingup", "--preset", "cpu", "--seeds", "1", "--steps", "2048",
                   "--depths", "0", "--set", "eval.every=0", "network.policy_hidden=[8]",
                   "network.value_hidden=[8]"]),
     ],
 }
+
+
+def override(largs: list[str], steps: int | None, seeds: int | None) -> list[str]:
+    """``largs`` with ``--steps`` and ``--seeds`` replaced (or added) where given."""
+    out = list(largs)
+    for flag, value in (("--steps", steps), ("--seeds", seeds)):
+        if value is None:
+            continue
+        if flag in out:
+            out[out.index(flag) + 1] = str(value)
+        else:
+            out += [flag, str(value)]
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -65,8 +105,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--deadline", type=float, default=540.0, help="seconds before running jobs stop")
     p.add_argument("--parallel", type=int, default=4, help="jobs at once")
     p.add_argument("--only", default="", help="comma-separated job names (default: all)")
+    p.add_argument("--steps", type=int, help="override every job's env steps per seed (a quick check)")
+    p.add_argument("--seeds", type=int, help="override every job's seeds (a quick check)")
     args = p.parse_args(argv)
-    jobs = PLANS[args.plan]
+    jobs = [(name, override(largs, args.steps, args.seeds)) for name, largs in PLANS[args.plan]]
     if args.only:
         wanted = args.only.split(",")
         unknown = sorted(set(wanted) - {j for j, _ in jobs})

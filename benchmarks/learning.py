@@ -8,10 +8,12 @@
 
 Each (task, depth) is one `stmax train` run with ``--seeds N`` vmapped seeds (the task's config with
 its GPU-sized top level unless ``--preset`` says otherwise, ``tree.depth`` set, plus ``--set``
-overrides), written to ``DIR/<task>-depth<d>[-E][-exact][-TAG]/`` (``-E`` for the E-variant,
-``-exact`` for the exact estimator, ``--tag TAG``). The script then
-prints a table (deterministic evaluation return, mean +- std over seeds, at the end and at fixed
-env-step budgets; task steps per decision; env steps per second of training; wall-clock; peak device
+overrides), written to ``DIR/<task>-depth<d>[-E][-exact][-distillC][-TAG]/`` (``-E`` for the
+E-variant, ``-exact`` for the exact estimator, ``-distillC`` for ``tree.distill_coef = C``, ``--tag
+TAG``). The script then prints a table (deterministic evaluation return, mean +- std over seeds, at
+the end and at fixed env-step budgets; the final stochastic (``sample``) and tree-free
+(``proposal``: the proposal's mean alone; at depth 0 the ``mean``, its policy being its proposal)
+returns; task steps per decision; env steps per second of training; wall-clock; peak device
 memory), writes ``DIR/learning.json`` and, per task, ``DIR/learning-<task>-steps.png`` and
 ``-time.png`` (return against env steps and against wall-clock, min..max band over seeds).
 
@@ -63,6 +65,12 @@ def curve(run_dir: pathlib.Path, mode: str = "mean") -> dict[str, list[float]]:
     }
 
 
+def last_train(run_dir: pathlib.Path, key: str) -> float | None:
+    """The last training row's ``key`` (e.g. ``distill_loss``), or None where no row logs it."""
+    rows = [r for r in train.read_metrics(run_dir) if r["kind"] == "train" and r.get(key) is not None]
+    return float(rows[-1][key]) if rows else None
+
+
 def at_budget(c: dict[str, list[float]], steps: int) -> tuple[float, float] | None:
     """(mean, std) of the last evaluation at or before ``steps`` env steps; None where the run
     has no evaluation that early or ended before ``steps``."""
@@ -78,6 +86,8 @@ def run_name(cfg: config.Config, tag: str = "") -> str:
         name += "-E"
     if cfg.tree.depth and cfg.tree.estimator != "snis":
         name += f"-{cfg.tree.estimator}"
+    if cfg.tree.depth and cfg.tree.distill_coef:
+        name += f"-distill{cfg.tree.distill_coef:g}"
     return f"{name}-{tag}" if tag else name
 
 
@@ -161,6 +171,8 @@ def result(run_dir: pathlib.Path, budgets: list[int]) -> dict:
             "branching": list(cfg.tree.shape_branching()), "seeds": cfg.train.num_seeds,
             "task_steps_per_decision": task_steps_per_decision(cfg, summary), "run": run_dir.name,
             "estimator": cfg.tree.estimator if cfg.tree.depth else "",
+            "distill_coef": cfg.tree.distill_coef if cfg.tree.depth else 0.0,
+            "distill_loss": last_train(run_dir, "distill_loss"),
             "summary": summary, "curve": c, "curve_sample": curve(run_dir, "sample"),
             "curve_proposal": curve(run_dir, "proposal"),
             "budgets": {str(b): at_budget(c, b) for b in budgets}}
@@ -180,10 +192,22 @@ def plots(results: list[dict], out: pathlib.Path) -> list[pathlib.Path]:
     return written
 
 
-def main(argv: list[str] | None = None) -> int:
-    from tasks import small_linalg
+def configs(args: argparse.Namespace) -> list[config.Config]:
+    """The config of every (task, depth) run that ``args`` (the parsed command line) names, in
+    order. Raises ValueError or ConfigError."""
+    depths = [int(d) for d in args.depths.split(",")]
+    widths = [int(b) for b in args.branching.split(",") if b]
+    if widths and max(depths) > len(widths):
+        raise ValueError(f"--branching {args.branching} has fewer widths than depth {max(depths)}")
+    return [config.load(task, overrides=[f"tree.depth={depth}", f"train.num_seeds={args.seeds}",
+                                         *([f"tree.branching={widths[:depth]}"] if widths and depth else []),
+                                         *args.set,
+                                         *([f"train.total_env_steps={args.steps}"] if args.steps else [])],
+                        preset=args.preset)
+            for task in args.tasks for depth in depths]
 
-    small_linalg.install_from_env()  # before anything is lowered (see tasks/small_linalg.py)
+
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("tasks", nargs="*")
     p.add_argument("--depths", default="0", help="comma-separated tree depths")
@@ -206,6 +230,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--compile-only", action="store_true",
                    help="with --precompile: fill the cache for the runs, train nothing")
     p.add_argument("--compile-config", metavar="FILE", help=argparse.SUPPRESS)  # child of --precompile
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from tasks import small_linalg
+
+    small_linalg.install_from_env()  # before anything is lowered (see tasks/small_linalg.py)
+    p = parser()
     args = p.parse_args(argv)
     if args.precompile and not args.compile_cache:
         p.error("--precompile needs --compile-cache DIR")
@@ -233,17 +265,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.tasks:
             p.error("name at least one task (or pass --report)")
         try:
-            depths = [int(d) for d in args.depths.split(",")]
-            widths = [int(b) for b in args.branching.split(",") if b]
-            if widths and max(depths) > len(widths):
-                raise ValueError(f"--branching {args.branching} has fewer widths than depth {max(depths)}")
-            cfgs = [config.load(task, overrides=[f"tree.depth={depth}", f"train.num_seeds={args.seeds}",
-                                                 *([f"tree.branching={widths[:depth]}"]
-                                                   if widths and depth else []),
-                                                 *args.set,
-                                                 *([f"train.total_env_steps={args.steps}"] if args.steps
-                                                   else [])], preset=args.preset)
-                    for task in args.tasks for depth in depths]
+            cfgs = configs(args)
         except (ValueError, config.ConfigError) as e:  # every config is checked before any training
             p.error(str(e))
         runs = [(cfg, out / run_name(cfg, args.tag)) for cfg in cfgs]
@@ -304,8 +326,9 @@ def precompiler(cfgs: list[config.Config], args: argparse.Namespace) -> Precompi
 
 
 def print_table(results: list[dict], budgets: list[int]) -> None:
-    head = ["task", "depth", "variant", "seeds", "env steps", "final return",
-            *[f"@{b / 1e6:g}M" for b in budgets], "task steps / decision", "steps/s", "wall s",
+    head = ["task", "depth", "variant", "distill", "seeds", "env steps", "final return",
+            *[f"@{b / 1e6:g}M" for b in budgets], "final sample", "final proposal (tree-free)",
+            "task steps / decision", "steps/s", "wall s",
             "compile s", "peak MiB", "device"]
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
@@ -314,10 +337,14 @@ def print_table(results: list[dict], budgets: list[int]) -> None:
         final = f"{c['mean'][-1]:.1f} ± {c['std'][-1]:.1f}" if c["mean"] else "-"
         steps = (f"{s['env_steps_per_seed']:.3g}" + ("" if s.get("complete", True) else " (partial)")
                  + (" (resumed)" if r.get("resumed_from") else ""))
-        cells = [r["task"], str(r["depth"]), r["variant"] or "-", str(r["seeds"]), steps, final]
+        cells = [r["task"], str(r["depth"]), r["variant"] or "-", f"{r.get('distill_coef') or 0:g}",
+                 str(r["seeds"]), steps, final]
         for b in budgets:
             v = r["budgets"][str(b)]
             cells.append(f"{v[0]:.1f} ± {v[1]:.1f}" if v else "-")
+        alone = (r.get("curve_proposal") or {}) if r["depth"] else c  # depth 0: the proposal is the policy
+        for cv in (r.get("curve_sample") or {}, alone):
+            cells.append(f"{cv['mean'][-1]:.1f} ± {cv['std'][-1]:.1f}" if cv.get("mean") else "-")
         mem = s.get("peak_device_bytes")
         comp = (r.get("compile") or {}).get("compile_s")
         cells += [str(r["task_steps_per_decision"]),

@@ -654,7 +654,85 @@ def _estimator_tables(results: pathlib.Path, base: str, groups: dict, episodes: 
     return block(srcs, *tables)
 
 
+# The distillation plan's results (`python benchmarks/gpu_plan.py distill --runs RUNS`): RUNS, unpacked
+# under benchmarks/results/, with an optional meta.json ({"card", "host", "jax", "date", "note"}).
+DISTILL = "gpu/distill/"
+
+
+def _plan_runs(task: str, best: int) -> list[tuple[str, str, str]]:
+    """(row label, job, run folder) of one task of the distillation plan, in table order."""
+    import gpu_plan
+
+    name, shape = task.split("-")[0], "x".join(["8", "2", "2"][:best])
+    rows = [("depth 0 (PPO)", f"{name}-base", f"{task}-depth0")]
+    for depth, label in ((1, "depth 1, K=8"), (best, f"depth {best}, {shape}")):
+        rows.append((label, f"{name}-base", f"{task}-depth{depth}"))
+        rows += [(f"{label}, distill {c:g}", f"{name}-distill{c:g}", f"{task}-depth{depth}-distill{c:g}")
+                 for c in gpu_plan.DISTILL_COEFS]
+    return rows
+
+
+def _curve_cell(c: dict | None, at: bool = False) -> str:
+    """A learning.json curve's last evaluation, mean ± std over seeds (``at``: and its env steps)."""
+    if not c or not c.get("mean"):
+        return "-"
+    text = f"{c['mean'][-1]:.1f} ± {c['std'][-1]:.1f}"
+    return f"{text} ({steps(c['env_steps'][-1])})" if at else text
+
+
+def _half(c: dict | None) -> dict | None:
+    """``c`` cut at its evaluation nearest half of its last one's env steps."""
+    if not c or not c.get("mean"):
+        return None
+    n = min(range(len(c["env_steps"])), key=lambda i: abs(c["env_steps"][i] - c["env_steps"][-1] / 2))
+    return {k: c[k][: n + 1] for k in ("env_steps", "mean", "std")}
+
+
+def distill(results: pathlib.Path) -> str:
+    """Tree return and tree-free (proposal) return, with and without distillation, against depth 0
+    at equal env steps: the distillation plan of `benchmarks/gpu_plan.py`."""
+    import gpu_plan
+
+    base = results / DISTILL
+    if not base.is_dir():
+        return (f"No results yet: `python benchmarks/gpu_plan.py distill --runs RUNS` trains them; "
+                f"RUNS unpacked as `benchmarks/results/{DISTILL}` renders here.\n")
+    meta = read_json(base / "meta.json") if (base / "meta.json").is_file() else {}
+    plan = dict(gpu_plan.PLANS["distill"])
+    srcs, tables = Sources(), []
+    for largs, best, _ in gpu_plan.DISTILL_TASKS:
+        task, body = largs[0], []
+        for label, job, run in _plan_runs(task, best):
+            path = base / job / "learning.json"
+            found = [r for r in read_json(path) if r["run"] == run] if path.is_file() else []
+            if not found:
+                body.append([label, "-", *["-"] * 6, "not run"])
+                continue
+            r = found[0]
+            s = r["summary"]
+            src = Source(f"python benchmarks/learning.py {' '.join(plan[job])} --out RUNS/{job}",
+                         meta.get("card", s.get("device", "?")), meta.get("jax", "not recorded"),
+                         meta.get("date", "not recorded"), meta.get("host", ""), meta.get("note", ""))
+            tree = r["depth"] > 0  # depth 0 has no tree: its policy is its proposal, `mean` tree-free
+            alone = r.get("curve_proposal") if tree else r["curve"]
+            loss = r.get("distill_loss")
+            body.append([label, srcs.ref(src, f"{DISTILL}{job}/{run}"),
+                         _curve_cell(r["curve"]) if tree else "-",
+                         _curve_cell(r.get("curve_sample")) if tree else "-",
+                         _curve_cell(alone), _curve_cell(_half(alone), at=True),
+                         "-" if loss is None else f"{loss:.3f}", str(r["task_steps_per_decision"]),
+                         steps(s["env_steps_per_seed"]) + ("" if s.get("complete", True) else " (cut)")])
+        tables.append([f"**{task}** (return, mean ± std over seeds of each seed's evaluation episodes)", "",
+                       *markdown_table(["run", "cmd", "tree `mean`, at the end", "tree `sample`, at the end",
+                                        "tree-free `proposal`, at the end",
+                                        "tree-free `proposal`, at ½ budget",
+                                        "`distill_loss` (last iteration)", "task steps / decision",
+                                        "env steps per seed"], body)])
+    return block(srcs, *tables)
+
+
 BLOCKS: dict[str, Callable[[pathlib.Path], str]] = {
+    "distill": distill,
     "estimators-gpu": estimators_gpu,
     "estimators-gpu-config": estimators_gpu_config,
     "env-gpu": env_gpu,

@@ -1,0 +1,132 @@
+"""The distillation plan (`benchmarks/gpu_plan.py distill`), its table in `benchmarks/learning.py`
+and its block in `benchmarks/report.py`.
+
+1. The plan's runs, resolved through learning.py's own command line, against the specification
+   written out here: per task, the CPU preset, 5 seeds, the CPU benchmark's env steps and
+   evaluation period; depth 0 once, depth 1 (K = 8) and the best depth (widths 8, 2, 2) without and
+   with each distillation coefficient; run folders unique.
+2. The report block on a synthetic results folder: each cell is the value the data puts there
+   (the last evaluation, the one nearest half the budget, depth 0's own mean as its tree-free
+   return), a missing job is "not run", and no folder renders the placeholder.
+3. learning.py's table shows the final stochastic and tree-free returns beside the deterministic.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import gpu_plan  # noqa: E402
+import learning  # noqa: E402
+import report  # noqa: E402
+
+# task -> (env steps per seed, eval.every, best depth)
+SPEC = {"cartpole-swingup": (150_000, 20, 3), "pendulum-swingup": (600_000, 40, 2),
+        "cheetah-run": (120_000, 20, 2)}
+
+
+def test_plan_runs_are_the_specified_ones():
+    runs = []
+    for job, largs in gpu_plan.PLANS["distill"]:
+        for cfg in learning.configs(learning.parser().parse_args(largs)):
+            runs.append((job, cfg))
+    seen = {}
+    for job, cfg in runs:
+        steps, every, _ = SPEC[cfg.task]
+        assert cfg.train.total_env_steps == steps and cfg.eval.every == every, job
+        assert cfg.train.num_seeds == 5 and cfg.env.num_envs == 64 and cfg.ppo.num_steps == 32, job
+        assert cfg.tree.estimator == "snis" and cfg.tree.variant == "C", job
+        key = (cfg.task, cfg.tree.depth, cfg.tree.shape_branching(), cfg.tree.distill_coef)
+        assert key not in seen, (job, key)
+        seen[key] = (job, learning.run_name(cfg))
+    want = set()
+    for task, (_, _, best) in SPEC.items():
+        want.add((task, 0, (), 0.0))
+        for c in (0.0, *gpu_plan.DISTILL_COEFS):
+            want |= {(task, 1, (8,), c), (task, best, (8, 2, 2)[:best], c)}
+    assert set(seen) == want
+    assert len(gpu_plan.DISTILL_COEFS) >= 1 and all(c > 0 for c in gpu_plan.DISTILL_COEFS)
+    folders = [f"{job}/{name}" for job, name in seen.values()]
+    assert len(set(folders)) == len(folders)
+    # the names the report block looks for are the plan's
+    for task, (_, _, best) in SPEC.items():
+        assert {f"{job}/{run}" for _, job, run in report._plan_runs(task, best)} == {
+            f for f in folders if f.split("/")[1].startswith(task)}
+
+
+def test_quick_check_overrides_steps_and_seeds():
+    largs = ["cartpole-swingup", "--seeds", "5", "--steps", "150000", "--depths", "1"]
+    assert gpu_plan.override(largs, 2048, 1) == ["cartpole-swingup", "--seeds", "1", "--steps", "2048",
+                                                 "--depths", "1"]
+    assert gpu_plan.override(["t"], None, 3) == ["t", "--seeds", "3"]
+    assert gpu_plan.override(largs, None, None) == largs
+
+
+def _curve(steps, means, stds):
+    return {"env_steps": steps, "time": [1.0] * len(steps), "mean": means, "std": stds,
+            "per_seed": [[m] for m in means]}
+
+
+def _result(run, depth, mean, sample=None, proposal=None, distill_loss=None, complete=True):
+    steps = [10_000, 20_000, 30_000, 40_000]
+    return {"run": run, "task": "cartpole-swingup", "depth": depth, "seeds": 5,
+            "task_steps_per_decision": {0: 1, 1: 8, 3: 56}[depth], "distill_loss": distill_loss,
+            "summary": {"env_steps_per_seed": 40_960, "device": "Test GPU", "complete": complete},
+            "curve": _curve(steps, *mean), "curve_sample": _curve(steps, *sample) if sample else None,
+            "curve_proposal": _curve(steps, *proposal) if proposal else _curve([], [], [])}
+
+
+def test_report_block_renders_the_plans_learning_json(tmp_path):
+    assert report.distill(tmp_path).startswith("No results yet: `python benchmarks/gpu_plan.py distill")
+    base = tmp_path / report.DISTILL
+    c = gpu_plan.DISTILL_COEFS[0]
+    (base / "cartpole-base").mkdir(parents=True)
+    (base / "cartpole-base" / "learning.json").write_text(json.dumps([
+        _result("cartpole-swingup-depth0", 0, ([1, 2, 3, 4.0], [0.5, 0.5, 0.5, 0.25])),
+        _result("cartpole-swingup-depth1", 1, ([10, 20, 30, 40.0], [1, 1, 1, 1.0]),
+                sample=([5, 6, 7, 8.0], [2, 2, 2, 2.0]), proposal=([100, 200, 300, 400.0], [3, 3, 3, 3.0]),
+                distill_loss=1.23456, complete=False)]))
+    (base / f"cartpole-distill{c:g}").mkdir()
+    (base / f"cartpole-distill{c:g}" / "learning.json").write_text(json.dumps([
+        _result(f"cartpole-swingup-depth3-distill{c:g}", 3, ([11, 12, 13, 14.0], [0, 0, 0, 0.0]),
+                sample=([1, 1, 1, 1.0], [0, 0, 0, 0.0]), proposal=([7, 8, 9, 9.5], [0, 0.1, 0, 0.5]),
+                distill_loss=0.5)]))
+    (base / "meta.json").write_text(json.dumps({"card": "Test GPU", "jax": "9.9", "date": "2026-12-31"}))
+    lines = report.distill(tmp_path).splitlines()
+    plan = dict(gpu_plan.PLANS["distill"])
+    assert lines[0] == (f"1. `python benchmarks/learning.py {' '.join(plan['cartpole-base'])} --out "
+                        "RUNS/cartpole-base`: Test GPU, JAX 9.9, 2026-12-31. Data: "
+                        "`gpu/distill/cartpole-base/`: cartpole-swingup-depth0, cartpole-swingup-depth1.")
+    # depth 0: no tree; its tree-free return is its own mean; at half of 40k: the 20k evaluation
+    assert "| depth 0 (PPO) | 1 | - | - | 4.0 ± 0.2 | 2.0 ± 0.5 (20k) | - | 1 | 41k |" in lines
+    assert ("| depth 1, K=8 | 1 | 40.0 ± 1.0 | 8.0 ± 2.0 | 400.0 ± 3.0 | 200.0 ± 3.0 (20k) | 1.235 | 8 | "
+            "41k (cut) |") in lines
+    assert (f"| depth 3, 8x2x2, distill {c:g} | 2 | 14.0 ± 0.0 | 1.0 ± 0.0 | 9.5 ± 0.5 | 8.0 ± 0.1 (20k) | "
+            "0.500 | 56 | 41k |") in lines
+    assert f"| depth 1, K=8, distill {c:g} | - | - | - | - | - | - | - | not run |" in lines
+    assert "| depth 3, 8x2x2 | - | - | - | - | - | - | - | not run |" in lines
+    per_task = 1 + 2 * (1 + len(gpu_plan.DISTILL_COEFS))
+    assert sum(line.startswith("| depth") for line in lines) == 3 * per_task
+
+
+def test_learning_table_shows_the_sample_and_tree_free_returns(capsys):
+    rows = [_result("cartpole-swingup-depth0", 0, ([1, 2, 3, 4.0], [0, 0, 0, 0.5])),
+            _result("cartpole-swingup-depth1", 1, ([10, 20, 30, 40.0], [1, 1, 1, 1.0]),
+                    sample=([5, 6, 7, 8.0], [2, 2, 2, 2.0]),
+                    proposal=([100, 200, 300, 400.0], [3, 3, 3, 3.0]))]
+    for r in rows:
+        r.update(variant="C" if r["depth"] else "", budgets={}, distill_coef=0.5 if r["depth"] else 0.0,
+                 summary={**r["summary"], "wall_time_s": 1.0, "steps_per_s": 10.0})
+    rows[0]["curve_sample"] = _curve([40_000], [3.5], [0.5])
+    learning.print_table(rows, [])
+    out = capsys.readouterr().out.splitlines()
+    head = [c.strip() for c in out[0].split("|")]
+    cells = [[c.strip() for c in line.split("|")] for line in out[2:]]
+    col = {name: head.index(name) for name in ("distill", "final return", "final sample",
+                                               "final proposal (tree-free)")}
+    assert [cells[0][col[k]] for k in col] == ["0", "4.0 ± 0.5", "3.5 ± 0.5", "4.0 ± 0.5"]
+    assert [cells[1][col[k]] for k in col] == ["0.5", "40.0 ± 1.0", "8.0 ± 2.0", "400.0 ± 3.0"]
