@@ -12,6 +12,8 @@ cut runs included), and ``--pack`` writes ``RUNS`` into one ``.tar.gz`` (a devic
 files). Running the plan again with the unpacked folder in place goes on where it stopped:
 `learning.py` reuses complete runs and resumes cut ones from their last checkpoint. ``--steps``
 and ``--seeds`` replace every job's (a quick check of a plan; its runs are not the plan's).
+``RUNS/plan.json`` keeps, over the calls on one folder, each job's status and its learning.py
+arguments as run.
 """
 
 from __future__ import annotations
@@ -97,6 +99,21 @@ def override(largs: list[str], steps: int | None, seeds: int | None) -> list[str
     return out
 
 
+def write_record(runs: pathlib.Path, plan: str, status: dict[str, str], jobs: dict[str, list[str]],
+                 seconds: float) -> None:
+    """``RUNS/plan.json``: each job's status and learning.py arguments, merged with what earlier
+    calls of the same plan on this folder wrote (their jobs stay; a job run again is updated)."""
+    path = runs / "plan.json"
+    try:
+        held = json.loads(path.read_text()) if path.is_file() else {}
+    except json.JSONDecodeError:
+        held = {}
+    held = held if isinstance(held, dict) and held.get("plan") == plan else {}
+    path.write_text(json.dumps({"plan": plan, "status": {**held.get("status", {}), **status},
+                                "jobs": {**held.get("jobs", {}), **jobs},
+                                "seconds": held.get("seconds", 0.0) + seconds}, indent=2))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("plan", choices=sorted(PLANS))
@@ -160,8 +177,7 @@ def main(argv: list[str] | None = None) -> int:
             with open(runs / f"{name}.log", "a") as log:
                 subprocess.run([sys.executable, str(HERE / "learning.py"), "--report", "--out", str(folder)],
                                stdout=log, stderr=subprocess.STDOUT, env=env)
-    (runs / "plan.json").write_text(json.dumps({"plan": args.plan, "status": status,
-                                                "seconds": time.monotonic() - t0}, indent=2))
+    write_record(runs, args.plan, status, dict(jobs), time.monotonic() - t0)
     if args.pack:
         with tarfile.open(args.pack, "w:gz") as tar:
             tar.add(runs, arcname=runs.name)

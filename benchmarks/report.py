@@ -698,21 +698,26 @@ def distill(results: pathlib.Path) -> str:
         return (f"No results yet: `python benchmarks/gpu_plan.py distill --runs RUNS` trains them; "
                 f"RUNS unpacked as `benchmarks/results/{DISTILL}` renders here.\n")
     meta = read_json(base / "meta.json") if (base / "meta.json").is_file() else {}
-    plan = dict(gpu_plan.PLANS["distill"])
+    # each job's learning.py arguments as run (plan.json), else as the plan defines them
+    ran = read_json(base / "plan.json").get("jobs", {}) if (base / "plan.json").is_file() else {}
+    plan = {**dict(gpu_plan.PLANS["distill"]), **ran}
+    data = {job: read_json(base / job / "learning.json") for job in plan
+            if (base / job / "learning.json").is_file()}
     srcs, tables = Sources(), []
     for largs, best, _ in gpu_plan.DISTILL_TASKS:
         task, body = largs[0], []
         for label, job, run in _plan_runs(task, best):
-            path = base / job / "learning.json"
-            found = [r for r in read_json(path) if r["run"] == run] if path.is_file() else []
+            found = [r for r in data.get(job, []) if r["run"] == run]
             if not found:
                 body.append([label, "-", *["-"] * 6, "not run"])
                 continue
             r = found[0]
             s = r["summary"]
-            src = Source(f"python benchmarks/learning.py {' '.join(plan[job])} --out RUNS/{job}",
-                         meta.get("card", s.get("device", "?")), meta.get("jax", "not recorded"),
-                         meta.get("date", "not recorded"), meta.get("host", ""), meta.get("note", ""))
+            devices = [x["summary"].get("device") for x in data[job]]
+            card = meta.get("card") or next((d for d in devices if d not in (None, "?")), "?")
+            src = Source(f"python benchmarks/learning.py {' '.join(plan[job])} --out RUNS/{job}", card,
+                         meta.get("jax", "not recorded"), meta.get("date", "not recorded"),
+                         meta.get("host", "host not recorded"), meta.get("note", ""))
             tree = r["depth"] > 0  # depth 0 has no tree: its policy is its proposal, `mean` tree-free
             alone = r.get("curve_proposal") if tree else r["curve"]
             loss = r.get("distill_loss")

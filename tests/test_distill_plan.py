@@ -66,6 +66,16 @@ def test_quick_check_overrides_steps_and_seeds():
     assert gpu_plan.override(largs, None, None) == largs
 
 
+def test_plan_record_keeps_earlier_calls(tmp_path):
+    gpu_plan.write_record(tmp_path, "distill", {"a": "complete"}, {"a": ["x", "--steps", "1"]}, 2.0)
+    gpu_plan.write_record(tmp_path, "distill", {"b": "exit 2", "a": "cut"}, {"b": ["y"]}, 3.0)
+    held = json.loads((tmp_path / "plan.json").read_text())
+    assert held == {"plan": "distill", "status": {"a": "cut", "b": "exit 2"},
+                    "jobs": {"a": ["x", "--steps", "1"], "b": ["y"]}, "seconds": 5.0}
+    gpu_plan.write_record(tmp_path, "smoke", {"c": "complete"}, {"c": []}, 1.0)  # another plan: anew
+    assert json.loads((tmp_path / "plan.json").read_text())["jobs"] == {"c": []}
+
+
 def _curve(steps, means, stds):
     return {"env_steps": steps, "time": [1.0] * len(steps), "mean": means, "std": stds,
             "per_seed": [[m] for m in means]}
@@ -96,11 +106,16 @@ def test_report_block_renders_the_plans_learning_json(tmp_path):
                 sample=([1, 1, 1, 1.0], [0, 0, 0, 0.0]), proposal=([7, 8, 9, 9.5], [0, 0.1, 0, 0.5]),
                 distill_loss=0.5)]))
     (base / "meta.json").write_text(json.dumps({"card": "Test GPU", "jax": "9.9", "date": "2026-12-31"}))
+    # the arguments a job ran with (plan.json) name its command, else the plan's own
+    gpu_plan.write_record(base, "distill", {}, {"cartpole-base": ["cartpole-swingup", "--steps", "7"]}, 1.0)
     lines = report.distill(tmp_path).splitlines()
     plan = dict(gpu_plan.PLANS["distill"])
-    assert lines[0] == (f"1. `python benchmarks/learning.py {' '.join(plan['cartpole-base'])} --out "
+    assert lines[0] == ("1. `python benchmarks/learning.py cartpole-swingup --steps 7 --out "
                         "RUNS/cartpole-base`: Test GPU, JAX 9.9, 2026-12-31. Data: "
                         "`gpu/distill/cartpole-base/`: cartpole-swingup-depth0, cartpole-swingup-depth1.")
+    job = f"cartpole-distill{c:g}"
+    assert lines[1].startswith(f"2. `python benchmarks/learning.py {' '.join(plan[job])} --out RUNS/{job}`: "
+                               "Test GPU")
     # depth 0: no tree; its tree-free return is its own mean; at half of 40k: the 20k evaluation
     assert "| depth 0 (PPO) | 1 | - | - | 4.0 ± 0.2 | 2.0 ± 0.5 (20k) | - | 1 | 41k |" in lines
     assert ("| depth 1, K=8 | 1 | 40.0 ± 1.0 | 8.0 ± 2.0 | 400.0 ± 3.0 | 200.0 ± 3.0 (20k) | 1.235 | 8 | "
