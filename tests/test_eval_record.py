@@ -340,6 +340,7 @@ def test_softtreemax_policy_evaluates_on_mjx_and_dm_control(tree_run, capsys):
         assert cli.main(argv) == 0
         r = json.loads(capsys.readouterr().out)
         assert r["lengths"] == [task.episode_length] and np.isfinite(r["return_mean"])
+        assert ("tree_expansion" in r) == (backend == "dm_control")  # the output says where it ran
         assert r["policy_stats"]["physics_steps"] == 5 * task.n_substeps
         assert 0 <= r["policy_stats"]["entropy"] <= np.log(K) + 1e-5
 
