@@ -44,6 +44,13 @@ from tasks import small_linalg
 MODES = policies.MODES
 BACKENDS = ("mjx", "dm_control")
 
+TREE_NEEDS_STATE = ("a SoftTreeMax policy expands its tree on MJX and needs the task's MJX State (the "
+                    "dm_control backend mirrors dm-control's physics into one at every step, "
+                    "Task.state_from_dm_control); --policy proposal acts from the observation alone")
+# What the dm_control backend does for a tree run, in its results.
+DM_CONTROL_TREE = ("the tree is expanded on MJX from dm-control's physics, mirrored into an MJX State "
+                   "at every step; the executed action steps dm-control")
+
 # Compiled functions, shared by every policy of one config: {(cfg, what, mode, ...): jitted fn}.
 _COMPILED: dict[tuple, Callable] = {}
 
@@ -122,7 +129,7 @@ class Policy:
         def act(params: Any, obs: jax.Array, key: jax.Array, state: Any = None
                 ) -> tuple[jax.Array, dict[str, jax.Array]]:
             if model.needs_state and state is None:
-                raise EvalError("a SoftTreeMax policy needs the task state to expand its tree")
+                raise EvalError(TREE_NEEDS_STATE)
             single = obs.ndim == 1
             if single:
                 obs = obs[None]
@@ -178,6 +185,35 @@ def load_policy(run_dir: pathlib.Path | str, checkpoint: int | None = None,
     return Policy(cfg=cfg, task=tasks.load(cfg.task), params=one, run_dir=run_dir, checkpoint=path,
                   iteration=int(meta["iteration"]), env_steps=meta.get("env_steps"),
                   seed_index=seed_index, meta=meta, tree_free=tree_free)
+
+
+def export_policy(policy: Policy, out: pathlib.Path | str, force: bool = False) -> pathlib.Path:
+    """Write ``policy``'s proposal (observation normaliser, actor, action box, task) to one file
+    that `stmax_mjx.exported.load` turns into a controller without the run (``stmax export``).
+    The file acts as ``stmax eval --policy proposal`` does, whatever the run's depth."""
+    from stmax_mjx import exported, networks, normalize
+
+    net = policy.cfg.network
+    actor = policy.params["net"]["actor"]["params"]
+    layers = len(net.policy_hidden) + 1
+    arrays = {"obs_mean": policy.params["obs_stats"].mean, "obs_var": policy.params["obs_stats"].var,
+              "action_low": policy.task.action_low, "action_high": policy.task.action_high}
+    for i in range(layers):
+        dense = actor["MLP_0"][f"Dense_{i}"]
+        arrays[f"layer{i}/kernel"], arrays[f"layer{i}/bias"] = dense["kernel"], dense["bias"]
+    if not net.state_dependent_std:
+        arrays["std_param"] = actor["std_param"]
+    header = {"task": policy.task.name, "obs_size": policy.task.obs_size,
+              "action_size": policy.task.action_size, "activation": net.activation,
+              "layers": layers, "state_dependent_std": net.state_dependent_std,
+              "min_std": net.min_std, "std_offset": networks.std_offset(net.init_log_std, net.min_std),
+              "normalize_obs": policy.cfg.ppo.normalize_obs, "obs_clip": normalize.CLIP,
+              "obs_eps": normalize.EPS,
+              "run_dir": str(policy.run_dir), "checkpoint": str(policy.checkpoint),
+              "iteration": policy.iteration, "env_steps": policy.env_steps,
+              "seed_index": policy.seed_index, "depth": policy.depth}
+    arrays = {k: np.asarray(jax.device_get(v), np.float32) for k, v in arrays.items()}
+    return exported.save(out, header, arrays, force)
 
 
 def check_episodes(episodes: int) -> None:
@@ -327,6 +363,7 @@ def evaluate_dm_control(policy: Policy, episodes: int = 2, mode: str = "mean", s
     wall = time.perf_counter() - t0
     result = {"backend": "dm_control", **policy.describe(), "mode": ran, "mode_requested": mode,
               "note": note, "seed": seed, "episodes": episodes,
+              **({"tree_expansion": DM_CONTROL_TREE} if policy.needs_state else {}),
               "episode_length": policy.task.episode_length, **_stats(np.asarray(returns)),
               "lengths": lengths, "wall_time_s": wall}
     if stats and stats[0]:
@@ -351,6 +388,8 @@ def format_result(r: dict[str, Any]) -> str:
              f"mode {r['mode']}, {r['episodes']} episode(s) of up to {r['episode_length']} steps"]
     if r.get("note"):
         lines.append(f"note: {r['note']}")
+    if r.get("tree_expansion"):
+        lines.append(f"tree: {r['tree_expansion']}")
     lines.append(f"return {r['return_mean']:.2f} +- {r['return_std']:.2f} "
                  f"(min {r['return_min']:.2f}, max {r['return_max']:.2f})")
     lines.append("episodes: " + " ".join(f"{x:.2f}" for x in r["returns"]))
@@ -361,4 +400,5 @@ def format_result(r: dict[str, Any]) -> str:
 
 
 __all__ = ["BACKENDS", "MODES", "EvalError", "Policy", "evaluate",
-           "evaluate_dm_control", "evaluate_mjx", "format_result", "load_policy", "rollout_fn"]
+           "evaluate_dm_control", "evaluate_mjx", "export_policy", "format_result", "load_policy",
+           "rollout_fn"]
