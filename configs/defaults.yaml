@@ -44,6 +44,7 @@ train:
   checkpoint_every: 50
   keep_checkpoints: 3
   iterations_per_call: 1
+  devices: 0  # 0: every visible device
 presets:
   # Small and sample-efficient, for a 2-core CPU: cartpole-balance reaches ~1000 in ~120k env steps.
   cpu:

@@ -46,10 +46,11 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    import dataclasses
     import pathlib
     import time
 
-    from stmax_mjx import config, train
+    from stmax_mjx import config, sharding, train
 
     if args.resume:
         if args.task or args.config or args.set or args.seeds or args.out:
@@ -57,21 +58,28 @@ def _cmd_train(args: argparse.Namespace) -> int:
                              "--config, --set, --seeds or --out")
         out = pathlib.Path(args.resume)
         cfg = train.load_run_config(out)
+        if args.devices is not None:
+            cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, devices=args.devices))
     else:
         if not args.task:
             raise UsageError("give a TASK (see `stmax tasks`) or --resume DIR")
         overrides = list(args.set or [])
         if args.seeds is not None:
             overrides.append(f"train.num_seeds={args.seeds}")
+        if args.devices is not None:
+            overrides.append(f"train.devices={args.devices}")
         preset = train.default_preset() if args.preset == "auto" else args.preset
         cfg = config.load(args.task, args.config, overrides, preset)
         stamp = time.strftime("%Y%m%d-%H%M%S")
         out = pathlib.Path(args.out) if args.out else pathlib.Path("runs") / f"{cfg.task}-{stamp}"
+    n = sharding.resolve(cfg)
+    where = train.default_preset() + (f" x {n} devices" if n > 1 else "")
     print(f"stmax train {cfg.task}: {cfg.train.num_seeds} seed(s) x {cfg.env.num_envs} envs, "
           f"{cfg.num_iterations} iterations of {cfg.batch_size} env steps, tree depth "
-          f"{cfg.tree.depth}, on {train.default_preset()} -> {out}", file=sys.stderr)
+          f"{cfg.tree.depth}, on {where} -> {out}", file=sys.stderr)
     summary = train.train(cfg, out, force=args.force, progress=not args.no_progress,
-                          resume=bool(args.resume))
+                          resume=bool(args.resume),
+                          devices=cfg.train.devices if args.resume else None)
     final = summary.get("final_eval", {}).get("mean")
     line = f"done: {summary['env_steps_per_seed']} env steps per seed in {summary['wall_time_s']:.0f} s"
     if final:
@@ -165,6 +173,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE",
                    help="override config keys, e.g. --set ppo.gamma=0.99 env.num_envs=256")
     p.add_argument("--seeds", type=int, help="independent seeds trained at once (vmapped)")
+    p.add_argument("--devices", type=int, metavar="N",
+                   help="devices of this host to train on, the envs split over them (default: every "
+                        "visible device, also N=0; sets train.devices; with --resume: continue on N devices)")
     p.add_argument("--out", help="run directory (default runs/TASK-DATE-TIME)")
     p.add_argument("--force", action="store_true", help="overwrite an existing run directory")
     p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")

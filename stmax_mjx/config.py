@@ -115,6 +115,10 @@ class TrainConfig:
     the call. More than 1 saves the host's per-call cost (dispatch, fetching metrics) on a GPU.
     eval.every and checkpoint_every must be multiples of it; the run's iterations are rounded up
     to one."""
+    devices: int = 0
+    """Devices of this host to train on, data parallel over the env axis (`stmax_mjx.sharding`):
+    each device steps env.num_envs / devices envs of every seed; 0: every device JAX sees. The same
+    training on any count that divides env.num_envs; checkpoints resume on any such count."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -384,6 +388,7 @@ def validate(cfg: Config) -> None:
         "ppo.max_grad_norm": cfg.ppo.max_grad_norm,
         "tree.depth": cfg.tree.depth,
         "train.seed": cfg.train.seed,
+        "train.devices": cfg.train.devices,
     }
     for key, value in non_negative.items():
         if value < 0:

@@ -189,6 +189,12 @@ class PPO:
               if p.lr_schedule == "linear" else p.learning_rate)
         self.optimizer = optax.chain(optax.clip_by_global_norm(p.max_grad_norm),
                                      optax.adam(lr, eps=1e-5))
+        # ``shard_envs(tree, axis)``: the same tree with that axis of its per-env leaves split over
+        # devices (`stmax_mjx.sharding.Sharder.constrain`); None on one device.
+        self.shard_envs: Callable[[Any, int], Any] | None = None
+
+    def _envs(self, tree: Any, axis: int = 0) -> Any:
+        return tree if self.shard_envs is None else self.shard_envs(tree, axis)
 
     def init(self, key: jax.Array) -> TrainState:
         k_actor, k_critic, k_env, k_next = jax.random.split(key, 4)
@@ -224,14 +230,16 @@ class PPO:
                 env, info = self.env.step(env, act.action)
             else:  # the policy has stepped the executed action already
                 env, info = self.env.advance(env, act.next_state)
+            env = env.replace(env=self._envs(env.env))
             next_value = pol.value(ts.params, pol.normalize(ts.obs_stats, info.obs))
             done = info.terminated | info.truncated
             ep_ret = ep_ret + info.reward
             ret_sum = ret_sum + jnp.sum(jnp.where(done, ep_ret, 0.0))
             ret_cnt = ret_cnt + jnp.sum(done)
             ep_ret = jnp.where(done, 0.0, ep_ret)
-            tr = Transition(obs, obs_raw, act.record, act.log_prob, value, next_value,
-                            info.reward * self.cfg.ppo.reward_scaling, info.terminated, done)
+            tr = self._envs(Transition(obs, obs_raw, act.record, act.log_prob, value, next_value,
+                                       info.reward * self.cfg.ppo.reward_scaling, info.terminated,
+                                       done))
             return (env, ep_ret, ret_sum, ret_cnt, nonfinite + info.nonfinite_count), tr
 
         zero = jnp.zeros((), jnp.float32)
@@ -270,8 +278,8 @@ class PPO:
 
         def epoch(carry, k):
             perm = jax.random.permutation(k, self.cfg.batch_size)
-            shuffled = jax.tree.map(
-                lambda x: x[perm].reshape((p.num_minibatches, -1) + x.shape[1:]), flat)
+            shuffled = self._envs(jax.tree.map(
+                lambda x: x[perm].reshape((p.num_minibatches, -1) + x.shape[1:]), flat), 1)
             return jax.lax.scan(minibatch, carry, shuffled)
 
         key, k_epochs = jax.random.split(ts.key)
@@ -299,6 +307,7 @@ class PPO:
         k_reset, k_act = jax.random.split(key)
         state = jax.vmap(self.task.reset)(jax.random.split(k_reset, n))
         state = jax.tree.map(lambda x: jnp.concatenate([x] * len(modes)), state)  # same starts
+        state = self._envs(state)
         which = jnp.arange(len(modes) * n) // n
 
         def act(state, k):

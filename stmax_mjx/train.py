@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stmax_mjx import checkpoint, config
+from stmax_mjx import checkpoint, config, sharding
 from stmax_mjx.ppo import PPO, TrainState
 from tasks import small_linalg
 
@@ -64,7 +64,23 @@ class Trainer:
         small_linalg.install_from_env()  # before anything is lowered (see tasks/small_linalg.py)
         self.cfg = cfg
         self.ppo = PPO(cfg)
-        self.init = jax.jit(jax.vmap(self.ppo.init))
+        # Over N > 1 devices: the state's shardings (`stmax_mjx.sharding`), pinned on the inputs and
+        # outputs of the jitted functions; on one device no sharding at all.
+        self.devices = sharding.resolve(cfg)
+        jit_init, jit_step, jit_eval = {}, {}, {}
+        self.state_shardings = None
+        self.sharded_axis = None
+        if self.devices > 1:
+            self.sharded_axis = sharding.axis_of(cfg, self.devices)
+            sharder = sharding.Sharder(self.devices, self.sharded_axis)
+            if self.sharded_axis == "envs":
+                self.ppo.shard_envs = sharder.constrain
+            self.state_shardings = sh = sharder.state(template(cfg))
+            rep, seeds = sharder.replicated, sharder.seeds
+            jit_init = {"in_shardings": (seeds,), "out_shardings": sh}
+            jit_step = {"in_shardings": (sh,), "out_shardings": (sh, rep)}
+            jit_eval = {"in_shardings": (sh, seeds), "out_shardings": rep}
+        self.init = jax.jit(jax.vmap(self.ppo.init), **jit_init)
         donate = () if jax.default_backend() == "cpu" else (0,)  # CPU cannot donate buffers
         # `iteration`: state -> (state, metrics), `per_call` iterations of all seeds; metrics are
         # (seeds,), or (per_call, seeds) when it is above 1 (a scan).
@@ -73,10 +89,10 @@ class Trainer:
         if k > 1:
             def many(ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
                 return jax.lax.scan(lambda s, _: one(s), ts, None, length=k)
-            self.iteration = jax.jit(many, donate_argnums=donate)
+            self.iteration = jax.jit(many, donate_argnums=donate, **jit_step)
         else:
-            self.iteration = jax.jit(one, donate_argnums=donate)
-        self._evaluate = jax.jit(jax.vmap(self.ppo.evaluate))
+            self.iteration = jax.jit(one, donate_argnums=donate, **jit_step)
+        self._evaluate = jax.jit(jax.vmap(self.ppo.evaluate), **jit_eval)
         self._compiled: dict[str, futures.Future] = {}
         self.compile_seconds: dict[str, float] = {}  # of the background compiles, as they end
 
@@ -103,6 +119,10 @@ class Trainer:
                 self._compiled[name] = pool.submit(timed, name, fn, args)
         pool.shutdown(wait=False)
         return True
+
+    def place(self, ts: TrainState) -> TrainState:
+        """A state from a checkpoint (host arrays, whole) onto this trainer's devices."""
+        return ts if self.state_shardings is None else jax.device_put(ts, self.state_shardings)
 
     def run_iteration(self, ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
         """`iteration`, through the background compile if one was started."""
@@ -173,7 +193,8 @@ def compile_key(cfg: config.Config) -> config.Config:
     cadence, and the run length where no schedule depends on it) set to their defaults: configs
     with the same key share one `Trainer` and its compiled functions. The seed is an argument of
     the compiled functions (`seed_keys`, `eval_keys` take it from the run's own config)."""
-    host = dataclasses.replace(cfg.train, seed=0, checkpoint_every=1, keep_checkpoints=1)
+    host = dataclasses.replace(cfg.train, seed=0, checkpoint_every=1, keep_checkpoints=1,
+                               devices=sharding.resolve(cfg))
     if cfg.ppo.lr_schedule == "constant":
         host = dataclasses.replace(host, total_env_steps=1)
     return dataclasses.replace(cfg, train=host, eval=dataclasses.replace(cfg.eval, every=0))
@@ -285,17 +306,21 @@ def device_peak_bytes() -> int | None:
 
 
 def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
-          progress: bool = True, resume: bool = False, stop_after: int | None = None
-          ) -> dict[str, Any]:
+          progress: bool = True, resume: bool = False, stop_after: int | None = None,
+          devices: int | None = None) -> dict[str, Any]:
     """Train ``cfg`` into run directory ``out`` (or continue it with ``resume``).
 
     ``stop_after``: stop after this many iterations of this call (for tests of resuming).
+    ``devices``: on resume, the device count to continue on (``train.devices``; default the run's).
     Returns the summary (also written to ``summary.json`` when the run completes).
     """
     out = pathlib.Path(out)
     if resume:
         cfg = load_run_config(out)
-    else:
+        if devices is not None:
+            cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, devices=devices))
+    n_devices = sharding.resolve(cfg)  # before anything is written or compiled
+    if not resume:
         prepare_run_dir(out, force)
         (out / "config.yaml").write_text(config.dump(cfg))
     trainer = Trainer.for_config(cfg)
@@ -307,6 +332,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
     if resume:
         path = checkpoint.find(ckpt_dir)
         ts, ck_meta = checkpoint.load(path, trainer.template(), expect=meta)
+        ts = trainer.place(ts)
         start = int(ck_meta["iteration"])
         log.truncate(start)
         prior_time = float(ck_meta.get("time", 0.0))
@@ -391,7 +417,9 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
         "steps_per_s": (done_iters - k) * steps_per_iter * cfg.train.num_seeds / steady_time
         if done_iters > k and steady_time > 0 else None,
         "task_steps_per_decision": trainer.ppo.policy.training_task_steps_per_decision,
-        "device": jax.devices()[0].device_kind, "peak_device_bytes": device_peak_bytes(),
+        "device": jax.devices()[0].device_kind, "devices": n_devices,
+        "sharded_axis": trainer.sharded_axis,
+        "peak_device_bytes": device_peak_bytes(),
         "complete": end == n_iter,
     }
     evals = [r for r in read_metrics(out) if r["kind"] == "eval"]
