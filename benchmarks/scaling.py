@@ -165,7 +165,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"note: {jax.device_count()} devices visible; counts above it fail", flush=True)
     out = args.out or RESULTS / f"scaling-{device_slug()}.json"
     payload = {**header(argv), "task": args.task, "envs_per_device": args.envs_per_device,
-               "repeats": args.repeats, "overrides": args.set, "rows": []}
+               "repeats": args.repeats, "overrides": args.set,
+               "xla_flags": _CHILD_ENV.get("XLA_FLAGS", ""), "rows": []}
     if cpu:
         payload["note"] = CPU_NOTE
         print(f"note: {CPU_NOTE}", flush=True)
