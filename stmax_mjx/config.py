@@ -119,6 +119,10 @@ class TrainConfig:
     """Every this many iterations, record the policy-gradient variance figures of ``stmax
     variance`` (16 batches of the run's own policy at its current parameters) into metrics.jsonl as
     a ``{"kind": "variance"}`` row; 0: never. A multiple of iterations_per_call."""
+    devices: int = 0
+    """Devices of this host to train on, data parallel over the env axis (`stmax_mjx.sharding`):
+    each device steps env.num_envs / devices envs of every seed; 0: every device JAX sees. The same
+    training on any count that divides env.num_envs; checkpoints resume on any such count."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -392,6 +396,7 @@ def validate(cfg: Config) -> None:
         "tree.depth": cfg.tree.depth,
         "train.seed": cfg.train.seed,
         "train.variance_every": cfg.train.variance_every,
+        "train.devices": cfg.train.devices,
     }
     for key, value in non_negative.items():
         if value < 0:
