@@ -655,8 +655,9 @@ def _estimator_tables(results: pathlib.Path, base: str, groups: dict, episodes: 
 
 
 # The distillation plan's results (`python benchmarks/gpu_plan.py distill --runs RUNS`): RUNS, unpacked
-# under benchmarks/results/, with an optional meta.json ({"card", "host", "jax", "date", "note"}).
-DISTILL = "gpu/distill/"
+# under benchmarks/results/, with an optional meta.json ({"card", "host", "jax", "date", "note"}); each
+# folder present renders its own tables.
+DISTILL = ("gpu/distill/", "cpu/distill-2026-12-16/")
 
 
 def _plan_runs(task: str, best: int) -> list[tuple[str, str, str]]:
@@ -691,19 +692,28 @@ def _half(c: dict | None) -> dict | None:
 def distill(results: pathlib.Path) -> str:
     """Tree return and tree-free (proposal) return, with and without distillation, against depth 0
     at equal env steps: the distillation plan of `benchmarks/gpu_plan.py`."""
+    present = [d for d in DISTILL if (results / d).is_dir()]
+    if not present:
+        return (f"No results yet: `python benchmarks/gpu_plan.py distill --runs RUNS` trains them; "
+                f"RUNS unpacked as `benchmarks/results/{DISTILL[0]}` renders here.\n")
+    srcs, tables = Sources(), []
+    for folder in present:
+        tables += _distill_tables(results, folder, srcs)
+    return block(srcs, *tables)
+
+
+def _distill_tables(results: pathlib.Path, folder: str, srcs: Sources) -> list[list[str]]:
+    """The distillation tables of one results folder, a table per task."""
     import gpu_plan
 
-    base = results / DISTILL
-    if not base.is_dir():
-        return (f"No results yet: `python benchmarks/gpu_plan.py distill --runs RUNS` trains them; "
-                f"RUNS unpacked as `benchmarks/results/{DISTILL}` renders here.\n")
+    base = results / folder
     meta = read_json(base / "meta.json") if (base / "meta.json").is_file() else {}
     # each job's learning.py arguments as run (plan.json), else as the plan defines them
     ran = read_json(base / "plan.json").get("jobs", {}) if (base / "plan.json").is_file() else {}
     plan = {**dict(gpu_plan.PLANS["distill"]), **ran}
     data = {job: read_json(base / job / "learning.json") for job in plan
             if (base / job / "learning.json").is_file()}
-    srcs, tables = Sources(), []
+    tables = []
     for largs, best, _ in gpu_plan.DISTILL_TASKS:
         task, body = largs[0], []
         for label, job, run in _plan_runs(task, best):
@@ -721,19 +731,21 @@ def distill(results: pathlib.Path) -> str:
             tree = r["depth"] > 0  # depth 0 has no tree: its policy is its proposal, `mean` tree-free
             alone = r.get("curve_proposal") if tree else r["curve"]
             loss = r.get("distill_loss")
-            body.append([label, srcs.ref(src, f"{DISTILL}{job}/{run}"),
+            body.append([label, srcs.ref(src, f"{folder}{job}/{run}"),
                          _curve_cell(r["curve"]) if tree else "-",
                          _curve_cell(r.get("curve_sample")) if tree else "-",
                          _curve_cell(alone), _curve_cell(_half(alone), at=True),
                          "-" if loss is None else f"{loss:.3f}", str(r["task_steps_per_decision"]),
                          steps(s["env_steps_per_seed"]) + ("" if s.get("complete", True) else " (cut)")])
+        if all(row[-1] == "not run" for row in body):
+            continue  # a task this folder has no run of
         tables.append([f"**{task}** (return, mean ± std over seeds of each seed's evaluation episodes)", "",
                        *markdown_table(["run", "cmd", "tree `mean`, at the end", "tree `sample`, at the end",
                                         "tree-free `proposal`, at the end",
                                         "tree-free `proposal`, at ½ budget",
                                         "`distill_loss` (last iteration)", "task steps / decision",
                                         "env steps per seed"], body)])
-    return block(srcs, *tables)
+    return tables
 
 
 BLOCKS: dict[str, Callable[[pathlib.Path], str]] = {
