@@ -737,8 +737,6 @@ def _distill_tables(results: pathlib.Path, folder: str, srcs: Sources) -> list[l
                          _curve_cell(alone), _curve_cell(_half(alone), at=True),
                          "-" if loss is None else f"{loss:.3f}", str(r["task_steps_per_decision"]),
                          steps(s["env_steps_per_seed"]) + ("" if s.get("complete", True) else " (cut)")])
-        if all(row[-1] == "not run" for row in body):
-            continue  # a task this folder has no run of
         tables.append([f"**{task}** (return, mean ± std over seeds of each seed's evaluation episodes)", "",
                        *markdown_table(["run", "cmd", "tree `mean`, at the end", "tree `sample`, at the end",
                                         "tree-free `proposal`, at the end",

@@ -92,7 +92,7 @@ def _result(run, depth, mean, sample=None, proposal=None, distill_loss=None, com
 
 def test_report_block_renders_the_plans_learning_json(tmp_path):
     assert report.distill(tmp_path).startswith("No results yet: `python benchmarks/gpu_plan.py distill")
-    base = tmp_path / report.DISTILL
+    base = tmp_path / report.DISTILL[0]
     c = gpu_plan.DISTILL_COEFS[0]
     (base / "cartpole-base").mkdir(parents=True)
     (base / "cartpole-base" / "learning.json").write_text(json.dumps([
