@@ -391,9 +391,9 @@ CPU_CHEETAH = "cpu/learning-cpu-2026-12-15-cheetah/"
 CPU_WALKER = "cpu/learning-cpu-2026-12-15-walker/"
 
 
-def env_gpu(results: pathlib.Path) -> str:
+def _env_table(results: pathlib.Path, rels: Sequence[str]) -> str:
     srcs, rows = Sources(), []
-    for rel in ("gpu/env_throughput-h100-2026-12-14b.json", "gpu/env_throughput-h100-2026-12-14.json"):
+    for rel in rels:
         src, data = speed_run(results, rel)
         ref = srcs.ref(src)
         rows += [[ref, r["task"], str(r["batch_size"]), str(r["n_substeps"]), num(r["task_sps"]),
@@ -402,6 +402,23 @@ def env_gpu(results: pathlib.Path) -> str:
     return block(srcs, markdown_table(
         ["cmd", "task", "batch", "substeps", "task steps/s", "mjx steps/s (x substeps)", "ratio task/mjx",
          "compile task (s)", "compile mjx (s)"], rows))
+
+
+def env_gpu(results: pathlib.Path) -> str:
+    return _env_table(results, ("gpu/env_throughput-h100-2026-12-14b.json",
+                                "gpu/env_throughput-h100-2026-12-14.json"))
+
+
+ENV_CPU = ("cpu/env_throughput-new-tasks-2026-12-16.json",
+           "cpu/env_throughput-swimmer-xla-cpu-fusion-emitters-off-2026-12-16.json",
+           "cpu/env_throughput-swimmer15-2026-12-16.json",
+           "cpu/env_throughput-fish-manipulator-humanoid-2026-12-16.json",
+           "cpu/env_throughput-humanoid-2026-12-16.json")
+
+
+def env_cpu(results: pathlib.Path) -> str:
+    """The new tasks' CPU rows, as `env_gpu` renders the GPU ones."""
+    return _env_table(results, ENV_CPU)
 
 
 def model_edits_cpu(results: pathlib.Path) -> str:
@@ -529,6 +546,38 @@ def learning_cpu_depth(results: pathlib.Path) -> str:
         Group("pendulum-swingup (E: depth 2)", _cpu_columns(CPU_C, "pendulum-swingup", 4, 2)),
         Group("cheetah-run (E: depth 3)", _cpu_columns(CPU_CHEETAH, "cheetah-run", 4, 3)),
         Group("walker-walk", _cpu_columns(CPU_WALKER, "walker-walk", 2, None))], memory=False)
+
+
+SMOKE_CPU = "cpu/smoke-new-tasks-2026-12-16/"
+SMOKE_RUNS = ("cartpole-swingup_sparse", "fish-upright", "swimmer-swimmer6", "humanoid-stand",
+              "manipulator-bring_ball")
+
+
+def smoke_cpu(results: pathlib.Path) -> str:
+    """Short CPU-preset runs of the new tasks: the training reward per step and the evaluation returns,
+    first against last."""
+    srcs, rows = Sources(), []
+
+    def span(evals: Sequence[Eval]) -> str:
+        if not evals:
+            return "-"
+        a, b = evals[0], evals[-1]
+        return f"{a.mean:.1f} ({steps(a.env_steps)}) -> {b.mean:.1f} ({steps(b.env_steps)})"
+
+    for name in SMOKE_RUNS:
+        run = Run(results, SMOKE_CPU + name)
+        if not run.trains:
+            raise ReportError(f"{run.dir}: no training rows")
+        reward = [float(r["reward_mean"]) for r in run.trains]
+        tenth = max(1, len(reward) // 10)
+        rows.append([run.task, srcs.ref(run.source, run.rel), steps(run.env_steps()), num(run.wall_s()),
+                     sig3(run.decisions_per_s()),
+                     f"{sum(reward[:tenth]) / tenth:.3f} -> {sum(reward[-tenth:]) / tenth:.3f}",
+                     span(run.evals), span(_mode_evals(run, "sample"))])
+    head = ["task", "cmd", "env steps", "wall-clock (s)", "env steps/s",
+            "training reward per step, first -> last tenth of the iterations",
+            "`mean` return (env steps), first -> last evaluation", "`sample` return, first -> last"]
+    return block(srcs, markdown_table(head, rows))
 
 
 def readme_runs(results: pathlib.Path) -> str:
@@ -751,6 +800,7 @@ BLOCKS: dict[str, Callable[[pathlib.Path], str]] = {
     "estimators-gpu": estimators_gpu,
     "estimators-gpu-config": estimators_gpu_config,
     "env-gpu": env_gpu,
+    "env-cpu": env_cpu,
     "model-edits-cpu": model_edits_cpu,
     "tree-gpu": tree_gpu,
     "train-speed-gpu": train_speed_gpu,
@@ -758,6 +808,7 @@ BLOCKS: dict[str, Callable[[pathlib.Path], str]] = {
     "learning-gpu-depth0": learning_gpu_depth0,
     "learning-gpu-depth": learning_gpu_depth,
     "learning-cpu-depth": learning_cpu_depth,
+    "smoke-cpu": smoke_cpu,
     "readme-commands": readme_runs,
     "headline": headline,
 }
