@@ -23,7 +23,8 @@ Variants (one per row; ``--variants`` lists them, comma-separated):
   ``no_energy``): max |qpos| and |qvel| difference after each window, and the number of windows
   whose end states are bitwise identical.
 
-Table on stdout, JSON (with every start's divergence) rewritten after each row.
+Table on stdout, JSON (with every start's divergence) rewritten after each row. With
+``JAX_ENABLE_X64=1`` MJX runs in float64 (the model and the states; rewards stay float32).
 
     python benchmarks/episode_divergence.py --tasks humanoid-stand \
         --variants all,mjx_contacts,without:solver_16_8
@@ -113,7 +114,7 @@ def mjx_divergence(task, starts, window: int) -> tuple[list[float], list[int], i
 
     fn = jax.jit(jax.vmap(final))
     arrays = jax.tree.map(lambda *x: jnp.stack(x), *[s["arrays"] for s in starts])
-    actions = jnp.asarray(np.stack([s["actions"] for s in starts]), jnp.float32)
+    actions = jnp.asarray(np.stack([s["actions"] for s in starts]), task._data0.qpos.dtype)
     obs, nonfinite = jax.block_until_ready(fn(arrays, actions))
     obs = np.asarray(obs, np.float64)
     dm = np.stack([s["dm_obs"] for s in starts])
