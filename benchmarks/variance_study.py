@@ -117,7 +117,9 @@ def plan(args: argparse.Namespace) -> list[Job]:
     jobs: list[Job] = []
     for task in tasks:
         run = pathlib.Path(given[task]) if task in given else out / "runs" / task
-        if task not in given:
+        needs_run = any(frac is not None and (not args.stages or stage in args.stages)
+                        for stage, frac in stages.items())
+        if task not in given and needs_run:  # the init stage needs no training run
             argv = [*py, "train", task, "--preset", "cpu", "--seeds", str(seeds), "--no-progress",
                     "--set", *train_set, *(args.train_set or [])]
             if (run / "checkpoints").is_dir() and not (run / "summary.json").is_file():
