@@ -1,15 +1,16 @@
-"""Render docs/variance.md's tables (and a figure per task) from a variance study's JSON.
+"""Render docs/variance.md's tables (and a figure per task) from variance studies' JSON.
 
-    python benchmarks/variance_report.py DIR                 # rewrite the block in docs/variance.md
+    python benchmarks/variance_report.py DIR [DIR ...]       # rewrite the block in docs/variance.md
     python benchmarks/variance_report.py DIR --check         # exit 1 where the doc differs
     python benchmarks/variance_report.py DIR --doc FILE --figures FOLDER
 
-``DIR`` is a `benchmarks/variance_study.py` folder: ``DIR/<task>/<stage>/<job>.json`` written by
-``stmax variance --json``. The block between ``<!-- variance:tables -->`` and ``<!-- /variance -->``
-is owned by this script. Per task and stage, one row per measured configuration (job and depth): the
-proposal group's figures (seed-aggregated, bootstrap 95% intervals) and, beside each, its ratio to
-the depth-0 configuration of the same stage (same seeds and batch keys; paired bootstrap intervals,
-recomputed from the Gram matrices the JSON keeps) and the paper's gamma^(2d).
+Each ``DIR`` is a `benchmarks/variance_study.py` folder: ``DIR/<task>/<stage>/<job>.json`` written
+by ``stmax variance --json``. Several folders (e.g. one per machine) merge into one set of tables; a
+job measured in two of them is an error. The block between ``<!-- variance:tables -->`` and ``<!--
+/variance -->`` is owned by this script. Per task and stage, one row per measured configuration (job
+and depth): the proposal group's figures (seed-aggregated, bootstrap 95% intervals) and, beside
+each, its ratio to the depth-0 configuration of the same stage (same seeds and batch keys; paired
+bootstrap intervals, recomputed from the Gram matrices the JSON keeps) and the paper's gamma^(2d).
 """
 
 from __future__ import annotations
@@ -46,15 +47,30 @@ def ci(v: dict, name: str, none: str = "inf") -> str:
     return f"{point} [{fmt(lo)}, {fmt(hi)}]"
 
 
-def read(study: pathlib.Path) -> dict[str, dict[str, dict[str, dict]]]:
-    """``{task: {stage: {job: document}}}``."""
+def read(studies: list[pathlib.Path]) -> dict[str, dict[str, dict[str, dict]]]:
+    """``{task: {stage: {job: document}}}`` over the study folders."""
     out: dict = {}
-    for path in sorted(study.glob("*/*/*.json")):
-        task, stage, job = path.parts[-3], path.parts[-2], path.stem
-        if task in ("runs", "logs"):
-            continue
-        out.setdefault(task, {}).setdefault(stage, {})[job] = json.loads(path.read_text())
+    seen: dict[tuple[str, str, str], pathlib.Path] = {}
+    for study in studies:
+        for path in sorted(study.glob("*/*/*.json")):
+            task, stage, job = path.parts[-3], path.parts[-2], path.stem
+            if task in ("runs", "logs"):
+                continue
+            if (task, stage, job) in seen:
+                raise SystemExit(f"variance_report: {task} {stage} {job} is in both {seen[task, stage, job]} "
+                                 f"and {path}")
+            seen[task, stage, job] = path
+            out.setdefault(task, {}).setdefault(stage, {})[job] = json.loads(path.read_text())
     return out
+
+
+def calls(study: pathlib.Path) -> tuple[list[dict], bool]:
+    """The folder's study calls (``study.json``) and whether it is a tiny validation."""
+    path = study / "study.json"
+    meta = json.loads(path.read_text()) if path.is_file() else {}
+    found = meta.get("calls") or ([{"command": meta["command"], "date": meta.get("date", "?")}]
+                                  if "command" in meta else [])
+    return found, bool(meta.get("tiny"))
 
 
 def stage_rows(docs: dict[str, dict], bootstrap: int = 1000) -> list[list[str]]:
@@ -82,17 +98,23 @@ def stage_rows(docs: dict[str, dict], bootstrap: int = 1000) -> list[list[str]]:
     return rows
 
 
-def render(study: pathlib.Path, figures: pathlib.Path, write: bool = True) -> str:
-    data = read(study)
+def render(studies: list[pathlib.Path], figures: pathlib.Path, write: bool = True) -> str:
+    data = read(studies)
     if not data:
-        raise SystemExit(f"variance_report: no study JSON under {study}/<task>/<stage>/")
-    meta = json.loads((study / "study.json").read_text()) if (study / "study.json").is_file() else {}
-    lines = []
+        raise SystemExit(f"variance_report: no study JSON under {', '.join(map(str, studies))}"
+                         "/<task>/<stage>/")
+    lines = ["Study commands (each call measures the listed jobs whose JSON is not there yet; each "
+             "JSON also keeps its own `stmax variance` command):", ""]
+    n = 0
+    for study in studies:
+        found, tiny = calls(study)
+        for c in found:
+            n += 1
+            lines.append(f"{n}. `{c['command']}` ({c.get('date', '?')})"
+                         + (" (**tiny size: a validation, not results**)" if tiny else ""))
+    lines.append("")
     any_doc = next(iter(next(iter(data.values())).values()))
     first = next(iter(any_doc.values()))
-    lines.append(f"Card: {first['device']}; date {first['date']}; study command: "
-                 f"`{meta.get('command', '?')}`" + (" (**tiny size: a validation, not results**)"
-                                                    if meta.get("tiny") else "") + ".")
     lines.append(f"Each measurement: {first['seeds']} seeds x {first['batches']} batches of "
                  f"{first['num_envs']} envs x {first['num_steps']} steps, warm-up {first['warmup']}, "
                  f"{first['bootstrap']} bootstrap replicates; gamma = {first['gamma']}. "
@@ -110,7 +132,8 @@ def render(study: pathlib.Path, figures: pathlib.Path, write: bool = True) -> st
                 f" (checkpoint iterations per seed {src.get('iterations')}, returns "
                 f"{[round(x, 1) for x in src.get('returns', [])]} of final "
                 f"{[round(x, 1) for x in src.get('final_returns', [])]})")
-            lines.append(f"**{task}, {STAGE_TITLES.get(stage, stage)}**{where}")
+            cards = ", ".join(sorted({f"{d['device']} {d['date']}" for d in docs.values()}))
+            lines.append(f"**{task}, {STAGE_TITLES.get(stage, stage)}**{where}; measured on {cards}")
             lines.append("")
             lines.append("| " + " | ".join(head) + " |")
             lines.append("|" + "---|" * len(head))
@@ -164,7 +187,7 @@ def plot(task: str, stages: dict, folder: pathlib.Path) -> pathlib.Path:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("study", type=pathlib.Path, help="a variance_study.py --out folder")
+    p.add_argument("study", type=pathlib.Path, nargs="+", help="variance_study.py --out folders")
     p.add_argument("--doc", type=pathlib.Path, default=DOC)
     p.add_argument("--figures", type=pathlib.Path, default=DOC.parent / "figures",
                    help="folder of the per-task figures (written unless --check)")

@@ -102,6 +102,24 @@ def measure_cost(depths, overrides, seeds, batches, envs, steps, warmup) -> floa
     return total
 
 
+def record_call(path: pathlib.Path, tiny: bool, jobs: list[Job]) -> None:
+    """Append this call (its command, date and jobs) to ``study.json``'s ``calls``: a study
+    resumed over several calls, or on several machines, keeps every call's command."""
+    held: dict = {}
+    if path.is_file():
+        try:
+            held = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            held = {}
+    calls = list(held.get("calls", []))
+    if "command" in held:  # a file written before ``calls`` existed: its one call
+        calls.append({k: held[k] for k in ("command", "date", "jobs") if k in held})
+    calls.append({"command": " ".join(sys.argv), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                  "jobs": [j.label for j in jobs]})
+    path.write_text(json.dumps({"tiny": bool(held.get("tiny", False)) or tiny, "base": BASE,
+                                "calls": calls}, indent=1))
+
+
 def plan(args: argparse.Namespace) -> list[Job]:
     out = pathlib.Path(args.out)
     py = [sys.executable, "-m", "stmax_mjx.cli"]
@@ -203,9 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.dry_run:
         return 0
     out.mkdir(parents=True, exist_ok=True)
-    (out / "study.json").write_text(json.dumps({"command": " ".join(sys.argv), "tiny": args.tiny,
-                                                "date": time.strftime("%Y-%m-%d"), "base": BASE,
-                                                "jobs": [j.label for j in jobs]}, indent=1))
+    record_call(out / "study.json", args.tiny, jobs)
     env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false",
            "PYTHONPATH": str(ROOT)}
     if args.platform == "cpu":
