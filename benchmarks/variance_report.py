@@ -6,8 +6,8 @@
 
 Each ``DIR`` is a `benchmarks/variance_study.py` folder: ``DIR/<task>/<stage>/<job>.json`` written
 by ``stmax variance --json``. Several folders (e.g. one per machine) merge into one set of tables; a
-job measured in two of them is an error. The block between ``<!-- variance:tables -->`` and ``<!--
-/variance -->`` is owned by this script. Per task and stage, one row per measured configuration (job
+job measured in two of them is an error. The block between ``<!-- variance:tables -->`` and
+``<!-- /variance -->`` is owned by this script. Per task and stage, one row per measured configuration (job
 and depth): the proposal group's figures (seed-aggregated, bootstrap 95% intervals) and, beside
 each, its ratio to the depth-0 configuration of the same stage (same seeds and batch keys; paired
 bootstrap intervals, recomputed from the Gram matrices the JSON keeps) and the paper's gamma^(2d).
