@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
+import warnings
 from collections.abc import Callable, Mapping
 from typing import Any, ClassVar
 
@@ -209,7 +210,11 @@ class Task:
         spec = self.load_spec()
         for edit in self.edits:
             edit.apply(spec)
-        self.mj_model = spec.compile()
+        with warnings.catch_warnings():
+            # dm-control's cheetah.xml sets `settotalmass`, which MuJoCo still applies but warns
+            # about on every compile; the model is dm-control's as it is.
+            warnings.filterwarnings("ignore", "compiler attribute 'settotalmass'", UserWarning)
+            self.mj_model = spec.compile()
         self.model = mjx.put_model(self.mj_model, impl="jax")
         timestep = float(self.mj_model.opt.timestep)
         control_timestep = self.control_timestep or timestep
