@@ -556,6 +556,19 @@ SMOKE_RUNS = ("cartpole-swingup_sparse", "fish-upright", "swimmer-swimmer6", "hu
 def smoke_cpu(results: pathlib.Path) -> str:
     """Short CPU-preset runs of the new tasks: the training reward per step and the evaluation returns,
     first against last."""
+    return _smoke(results, SMOKE_CPU, SMOKE_RUNS)
+
+
+SMOKE_GPU = "gpu/smoke-new-tasks-2026-12-16/"
+SMOKE_GPU_RUNS = ("humanoid-stand", "manipulator-bring_ball")
+
+
+def smoke_gpu(results: pathlib.Path) -> str:
+    """The new tasks too slow to learn on the CPU, GPU preset on a GPU: as ``smoke_cpu``."""
+    return _smoke(results, SMOKE_GPU, SMOKE_GPU_RUNS)
+
+
+def _smoke(results: pathlib.Path, folder: str, names: Sequence[str]) -> str:
     srcs, rows = Sources(), []
 
     def span(evals: Sequence[Eval]) -> str:
@@ -564,8 +577,8 @@ def smoke_cpu(results: pathlib.Path) -> str:
         a, b = evals[0], evals[-1]
         return f"{a.mean:.1f} ({steps(a.env_steps)}) -> {b.mean:.1f} ({steps(b.env_steps)})"
 
-    for name in SMOKE_RUNS:
-        run = Run(results, SMOKE_CPU + name)
+    for name in names:
+        run = Run(results, folder + name)
         if not run.trains:
             raise ReportError(f"{run.dir}: no training rows")
         reward = [float(r["reward_mean"]) for r in run.trains]

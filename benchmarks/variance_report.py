@@ -1,16 +1,17 @@
 """Render docs/variance.md's tables (and a figure per task) from variance studies' JSON.
 
-    python benchmarks/variance_report.py DIR [DIR ...]       # rewrite the block in docs/variance.md
-    python benchmarks/variance_report.py DIR --check         # exit 1 where the doc differs
+    python benchmarks/variance_report.py [DIR ...]           # rewrite the block in docs/variance.md
+    python benchmarks/variance_report.py --check             # exit 1 where the doc differs
     python benchmarks/variance_report.py DIR --doc FILE --figures FOLDER
 
-Each ``DIR`` is a `benchmarks/variance_study.py` folder: ``DIR/<task>/<stage>/<job>.json`` written
-by ``stmax variance --json``. Several folders (e.g. one per machine) merge into one set of tables; a
-job measured in two of them is an error. The block between ``<!-- variance:tables -->`` and
-``<!-- /variance -->`` is owned by this script. Per task and stage, one row per measured configuration (job
-and depth): the proposal group's figures (seed-aggregated, bootstrap 95% intervals) and, beside
-each, its ratio to the depth-0 configuration of the same stage (same seeds and batch keys; paired
-bootstrap intervals, recomputed from the Gram matrices the JSON keeps) and the paper's gamma^(2d).
+Each ``DIR`` (default: the committed folders, ``STUDIES``) is a `benchmarks/variance_study.py`
+folder: ``DIR/<task>/<stage>/<job>.json`` written by ``stmax variance --json``. Several folders
+(e.g. one per machine) merge into one set of tables; a job measured in two of them is an error.
+The block between ``<!-- variance:tables -->`` and ``<!-- /variance -->`` is owned by this script.
+Per task and stage, one row per measured configuration (job and depth): the proposal group's
+figures (seed-aggregated, bootstrap 95% intervals) and, beside each, its ratio to the depth-0
+configuration of the same stage (same seeds and batch keys; paired bootstrap intervals,
+recomputed from the Gram matrices the JSON keeps) and the paper's gamma^(2d).
 """
 
 from __future__ import annotations
@@ -29,6 +30,8 @@ sys.path.insert(0, str(ROOT))
 from stmax_mjx import variance  # noqa: E402
 
 DOC = ROOT / "docs" / "variance.md"
+# The committed study folders that docs/variance.md renders (the default of DIR).
+STUDIES = (ROOT / "benchmarks" / "results" / "cpu" / "variance-2026-12-16",)
 STAGE_TITLES = {"init": "initial parameters", "r30": "checkpoints at 30% of the final return",
                 "r70": "checkpoints at 70% of the final return"}
 _BLOCK = re.compile(r"(<!-- variance:tables -->\n)(.*?)(<!-- /variance -->)", re.S)
@@ -187,7 +190,8 @@ def plot(task: str, stages: dict, folder: pathlib.Path) -> pathlib.Path:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("study", type=pathlib.Path, nargs="+", help="variance_study.py --out folders")
+    p.add_argument("study", type=pathlib.Path, nargs="*", default=list(STUDIES),
+                   help="variance_study.py --out folders (default: the committed ones, STUDIES)")
     p.add_argument("--doc", type=pathlib.Path, default=DOC)
     p.add_argument("--figures", type=pathlib.Path, default=DOC.parent / "figures",
                    help="folder of the per-task figures (written unless --check)")

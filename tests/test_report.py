@@ -158,3 +158,10 @@ def test_malformed_data_is_one_line_naming_the_block(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert err == "report: block tree-gpu: the data has no field 'ratio'"
     assert docs[0].read_text() == before
+
+
+def test_the_variance_doc_matches_the_committed_study():
+    """docs/variance.md's tables are what the committed variance study folders render."""
+    import variance_report
+
+    assert variance_report.main(["--check"]) == 0
