@@ -8,7 +8,8 @@ initial parameters and at checkpoints matched by return, on cartpole-swingup and
     python benchmarks/variance_study.py --out DIR --dry-run          # the plan and its cost, no work
 
 Per task: a training run (``stmax train TASK --preset cpu --seeds 5``, depth 0, a checkpoint and an
-evaluation every 20 iterations, all checkpoints kept; or the run given with ``--runs``), then jobs of
+evaluation every 20 iterations, all checkpoints kept; or the run given with ``--runs``; none when
+``--stages init`` alone is asked for), then jobs of
 ``stmax variance`` at three *stages*: ``init`` (the run's initial parameters: the task config's
 ``PPO.init`` of the same seeds), ``r30`` and ``r70`` (per seed, the first checkpoint whose evaluation
 return reached 30% / 70% of that seed's final return, ``--at-return``). The design is factorial-lite:
