@@ -559,15 +559,6 @@ def smoke_cpu(results: pathlib.Path) -> str:
     return _smoke(results, SMOKE_CPU, SMOKE_RUNS)
 
 
-SMOKE_GPU = "gpu/smoke-new-tasks-2026-12-16/"
-SMOKE_GPU_RUNS = ("humanoid-stand", "manipulator-bring_ball")
-
-
-def smoke_gpu(results: pathlib.Path) -> str:
-    """The new tasks too slow to learn on the CPU, GPU preset on a GPU: as ``smoke_cpu``."""
-    return _smoke(results, SMOKE_GPU, SMOKE_GPU_RUNS)
-
-
 def _smoke(results: pathlib.Path, folder: str, names: Sequence[str]) -> str:
     srcs, rows = Sources(), []
 

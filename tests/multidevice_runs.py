@@ -28,15 +28,15 @@ DEPTH0 = [*TINY, "train.num_seeds=2", "eval.every=2", "eval.num_envs=2"]
 # depth 1 (4 root candidates), 1 seed: the envs are split; no evaluation
 DEPTH1 = [*TINY, "train.num_seeds=1", "eval.every=0", "tree.depth=1", "tree.branching=[4]"]
 # (name, overrides, devices, devices to resume on after 2 iterations or None)
-# (the 2-device runs do not evaluate: their seeds evaluate apart, as on one device, and each
-# evaluation compiles for as long as the iteration)
+# (only d0-n4 evaluates beside the reference: the 2-device runs' seeds evaluate apart, as on one
+# device, and each evaluation compiles for as long as the iteration)
 NO_EVAL = [*DEPTH0, "eval.every=0"]
 RUNS = [
     ("d0-n1", DEPTH0, 1, None),
     ("d0-n2", NO_EVAL, 2, None),
     ("d0-n4", DEPTH0, 4, None),
     ("d0-n2-resume-n1", NO_EVAL, 2, 1),
-    ("d0-n1-resume-n4", DEPTH0, 1, 4),
+    ("d0-n1-resume-n4", NO_EVAL, 1, 4),
     ("d1-n1", DEPTH1, 1, None),
     ("d1-n2", DEPTH1, 2, None),
 ]

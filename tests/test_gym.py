@@ -25,9 +25,9 @@ import tasks.gym as tgym
 
 NAME = "cartpole-swingup"
 NUM_ENVS = 8
-# check_env on cartpole and on one task each of fish, humanoid, manipulator and swimmer (the cheapest
-# of each to compile); benchmarks/gym_check_env.py runs it on every task (its results: docs/tasks.md).
-CHECK_ENV_TASKS = (NAME, "fish-swim", "humanoid-stand", "manipulator-bring_ball", "swimmer-swimmer6")
+# check_env on cartpole, fish and swimmer; humanoid and manipulator (25-40 s each to compile here)
+# and every other task are checked by benchmarks/gym_check_env.py (its results: docs/tasks.md).
+CHECK_ENV_TASKS = (NAME, "fish-swim", "swimmer-swimmer6")
 
 
 @functools.cache
