@@ -71,9 +71,7 @@ def calls(study: pathlib.Path) -> tuple[list[dict], bool]:
     """The folder's study calls (``study.json``) and whether it is a tiny validation."""
     path = study / "study.json"
     meta = json.loads(path.read_text()) if path.is_file() else {}
-    found = meta.get("calls") or ([{"command": meta["command"], "date": meta.get("date", "?")}]
-                                  if "command" in meta else [])
-    return found, bool(meta.get("tiny"))
+    return meta.get("calls", []), bool(meta.get("tiny"))
 
 
 def stage_rows(docs: dict[str, dict], bootstrap: int = 1000) -> list[list[str]]:

@@ -133,12 +133,12 @@ def plan(args: argparse.Namespace) -> list[Job]:
     envs, steps = (32, 16) if args.tiny else (64, 32)
     train_steps = 20480 if args.tiny else 1_000_000
     size = [s for s in train_set if s.split("=")[0] in ("env.num_envs", "ppo.num_steps")]
+    needs_run = any(frac is not None and (not args.stages or stage in args.stages)
+                    for stage, frac in stages.items())  # the init stage needs no training run
     jobs: list[Job] = []
     for task in tasks:
         run = pathlib.Path(given[task]) if task in given else out / "runs" / task
-        needs_run = any(frac is not None and (not args.stages or stage in args.stages)
-                        for stage, frac in stages.items())
-        if task not in given and needs_run:  # the init stage needs no training run
+        if task not in given and needs_run:
             argv = [*py, "train", task, "--preset", "cpu", "--seeds", str(seeds), "--no-progress",
                     "--set", *train_set, *(args.train_set or [])]
             if (run / "checkpoints").is_dir() and not (run / "summary.json").is_file():
