@@ -34,10 +34,10 @@ PEND = ["pendulum-swingup", "--preset", "cpu", "--seeds", "5", "--steps", "60000
 
 CHEETAH = ["cheetah-run", "--preset", "cpu", "--seeds", "5", "--steps", "120000"]
 # Distillation (tree.distill_coef): its coefficients, and per task the CPU benchmark's best depth
-# (docs/benchmarks.md, "CPU, learning by depth"; cheetah-run's depth 3 costs 2x its depth 2), with
-# the evaluation period of that benchmark.
+# (docs/benchmarks.md, "CPU, learning by depth"; cheetah-run's depth 3 costs 2x its depth 2), a
+# budget of whole iterations (CPU preset: 2048 env steps each) and an evaluation period.
 DISTILL_COEFS = (0.1, 1.0)
-DISTILL_TASKS = ((CART, 3, 20), (PEND, 2, 40), (CHEETAH, 2, 20))
+DISTILL_TASKS = (([*CART[:-1], "163840"], 3, 10), ([*PEND[:-1], "614400"], 2, 30), (CHEETAH, 2, 20))
 
 
 def _distill_jobs() -> list[tuple[str, list[str]]]:
