@@ -24,8 +24,8 @@ import gpu_plan  # noqa: E402
 import learning  # noqa: E402
 import report  # noqa: E402
 
-# task -> (env steps per seed, eval.every, best depth)
-SPEC = {"cartpole-swingup": (150_000, 20, 3), "pendulum-swingup": (600_000, 40, 2),
+# task -> (env steps per seed, eval.every, best depth): those of the committed CPU runs
+SPEC = {"cartpole-swingup": (163_840, 10, 3), "pendulum-swingup": (614_400, 30, 2),
         "cheetah-run": (120_000, 20, 2)}
 
 
