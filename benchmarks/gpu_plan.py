@@ -49,16 +49,36 @@ def _distill_jobs() -> list[tuple[str, list[str]]]:
         for base, best, every in DISTILL_TASKS:
             name = base[0].split("-")[0]
             depths = "0,1," + str(best) if c is None else f"1,{best}"
-            extra = [] if c is None else [f"tree.distill_coef={c:g}"]
+            extra = [f"tree.distill_coef={0 if c is None else c:g}"]
             jobs.append((f"{name}-{'base' if c is None else f'distill{c:g}'}",
                          [*base, "--depths", depths, "--branching", "8,2,2",
                           "--set", f"eval.every={every}", *extra]))
     return jobs
 
 
+def distill_off(largs: list[str]) -> list[str]:
+    """learning.py arguments ``largs`` with ``tree.distill_coef=0`` first in their ``--set`` (a new
+    ``--set`` before ``--out``, else at the end), unless they set the coefficient already."""
+    largs = list(largs)
+    if any(a.startswith("tree.distill_coef=") for a in largs):
+        return largs
+    if "--set" in largs:
+        i, add = largs.index("--set") + 1, ["tree.distill_coef=0"]
+    else:
+        i, add = largs.index("--out") if "--out" in largs else len(largs), ["--set", "tree.distill_coef=0"]
+    largs[i:i] = add
+    return largs
+
+
+def undistilled(jobs: list[tuple[str, list[str]]]) -> list[tuple[str, list[str]]]:
+    """``jobs`` without distillation: plans whose committed results were trained without it, the
+    default then, keep it off so that they reproduce them."""
+    return [(job, distill_off(largs)) for job, largs in jobs]
+
+
 # name -> [(job, learning.py arguments)], in priority order.
 PLANS: dict[str, list[tuple[str, list[str]]]] = {
-    "estimators": [
+    "estimators": undistilled([
         ("cartpole-snis", [*CART, "--depths", "0,1,2", "--branching", "8,2", "--set", "eval.every=20"]),
         ("cartpole-exact", [*CART, "--depths", "1,2", "--branching", "8,2",
                             "--set", "eval.every=20", "tree.estimator=exact"]),
@@ -69,22 +89,22 @@ PLANS: dict[str, list[tuple[str, list[str]]]] = {
                             "--set", "eval.every=20", "tree.leaf=learned", "tree.behaviour=uniform"]),
         ("cartpole-beta0", [*CART, "--depths", "1", "--branching", "8", "--tag", "beta0",
                             "--set", "eval.every=20", "tree.learn_beta=false", "tree.beta_init=0.001"]),
-    ],
-    "estimators-gpu": [  # the GPU configs (2048 envs), depth 1 (K = 8), both estimators
+    ]),
+    "estimators-gpu": undistilled([  # the GPU configs (2048 envs), depth 1 (K = 8), both estimators
         *[(f"{task}-{est}", [task, "--preset", "gpu", "--seeds", "5", "--steps", str(n), "--depths", "1",
                              "--branching", "8", "--set", "eval.every=10", "train.checkpoint_every=10",
                              f"tree.estimator={est}"])
           for task, n in (("cartpole-swingup", 3_000_000), ("pendulum-swingup", 4_000_000),
                           ("cheetah-run", 2_000_000)) for est in ("snis", "exact")],
-    ],
-    "depth-gpu": [  # the GPU configs (2048 envs), 5 seeds: walker-walk and cheetah-run by depth
+    ]),
+    "depth-gpu": undistilled([  # the GPU configs (2048 envs), 5 seeds: walker-walk and cheetah-run by depth
         *[(f"{task}-d{d}", [task, "--preset", "gpu", "--seeds", "5", "--steps", str(n), "--depths", str(d),
                             "--branching", "8,2", "--set", f"eval.every={every}", "eval.num_envs=32",
                             "train.checkpoint_every=1000"])
           for task, runs in (("walker-walk", ((0, 6_000_000, 10), (1, 1_500_000, 4), (2, 600_000, 2))),
                              ("cheetah-run", ((0, 12_000_000, 20), (1, 3_000_000, 5), (2, 1_200_000, 2))))
           for d, n, every in runs],
-    ],
+    ]),
     "distill": _distill_jobs(),  # docs/benchmarks.md, "Distillation and the tree-free policy"
     "smoke": [  # a few seconds on a CPU: checks the plan machinery
         ("tiny", ["pendulum-swingup", "--preset", "cpu", "--seeds", "1", "--steps", "2048",

@@ -9,9 +9,10 @@
 Each (task, depth) is one `stmax train` run with ``--seeds N`` vmapped seeds (the task's config with
 its GPU-sized top level unless ``--preset`` says otherwise, ``tree.depth`` set, plus ``--set``
 overrides), written to ``DIR/<task>-depth<d>[-E][-exact][-distillC][-TAG]/`` (``-E`` for the
-E-variant, ``-exact`` for the exact estimator, ``-distillC`` for ``tree.distill_coef = C``, ``--tag
-TAG``). The script then prints a table (deterministic evaluation return, mean +- std over seeds, at
-the end and at fixed env-step budgets; the final stochastic (``sample``) and tree-free
+E-variant, ``-exact`` for the exact estimator, ``-distillC`` for ``tree.distill_coef = C > 0``, the
+default 0.1 included, none for a tree trained without distillation; ``--tag TAG``). The script
+then prints a table (deterministic evaluation return, mean +- std over seeds, at the end and at
+fixed env-step budgets; the final stochastic (``sample``) and tree-free
 (``proposal``: the proposal's mean alone; at depth 0 the ``mean``, its policy being its proposal)
 returns; task steps per decision; env steps per second of training; wall-clock; peak device
 memory), writes ``DIR/learning.json`` and, per task, ``DIR/learning-<task>-steps.png`` and

@@ -105,6 +105,20 @@ def read_json(path: pathlib.Path) -> Any:
         raise ReportError(f"{path}: not JSON ({e})") from None
 
 
+def pin_distill(command: str, distill_coef: float) -> str:
+    """``command`` as it reproduces its runs with today's defaults. Tree runs trained without
+    distillation (``tree.distill_coef`` 0, the default before it became 0.1, or a config that
+    predates the key) get ``tree.distill_coef=0`` added where their command trains a tree and
+    does not set it."""
+    import gpu_plan
+
+    depths = re.search(r"--depths (\S+)", command)
+    if (distill_coef or "learning.py" not in command or not depths
+            or not any(d.strip() not in ("", "0") for d in depths.group(1).split(","))):
+        return command
+    return " ".join(gpu_plan.distill_off(command.split()))
+
+
 @dataclasses.dataclass
 class Source:
     """One command and what it ran on: the numbered entries at the top of a block."""
@@ -167,6 +181,7 @@ class Run:
         b = list(tree.get("branching", [8])) if self.depth else []
         self.branching = (b + b[-1:] * self.depth)[: self.depth]
         self.max_width = int(tree.get("max_width", 0))
+        self.distill_coef = float(tree.get("distill_coef", 0.0))  # a config without it: no distillation
         self.evals, self.trains = self._metrics()
         path = self.dir / "summary.json"
         self.summary = read_json(path) if path.is_file() else None
@@ -207,8 +222,8 @@ class Run:
                 if key not in meta.get("runs", {}):
                     raise ReportError(f"{path} says nothing of run {key}")
                 r = meta["runs"][key]
-                return Source(r["command"], meta["card"], meta["jax"], r["date"], meta.get("host", ""),
-                              r.get("note", ""))
+                return Source(pin_distill(r["command"], self.distill_coef), meta["card"], meta["jax"],
+                              r["date"], meta.get("host", ""), r.get("note", ""))
             if parent == results:
                 break
         raise ReportError(f"{self.dir}: no meta.json above it")
@@ -778,7 +793,8 @@ def _distill_tables(results: pathlib.Path, folder: str, srcs: Sources) -> list[l
             s = r["summary"]
             devices = [x["summary"].get("device") for x in data[job]]
             card = meta.get("card") or next((d for d in devices if d not in (None, "?")), "?")
-            src = Source(f"python benchmarks/learning.py {' '.join(plan[job])} --out RUNS/{job}", card,
+            src = Source(pin_distill(f"python benchmarks/learning.py {' '.join(plan[job])} --out RUNS/{job}",
+                                     r.get("distill_coef", 0.0)), card,
                          meta.get("jax", "not recorded"), meta.get("date", "not recorded"),
                          meta.get("host", "host not recorded"), meta.get("note", ""))
             tree = r["depth"] > 0  # depth 0 has no tree: its policy is its proposal, `mean` tree-free

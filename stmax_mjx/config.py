@@ -154,9 +154,11 @@ class TreeConfig:
     """Train log beta through the policy loss (else it stays at beta_init)."""
     candidate_ent_coef: float = 0.0
     """Entropy bonus coefficient of the distribution over candidates."""
-    distill_coef: float = 0.0
+    distill_coef: float = 0.1
     """Weight of the distillation loss: the cross-entropy -sum_k p_k log pi_phi(a_k|s) that moves the
-    proposal towards the tree's acting-time distribution p over its root candidates (0: off)."""
+    proposal towards the tree's acting-time distribution p over its root candidates (0: off). At the
+    default 0.1 docs/benchmarks.md's distillation benchmark measured a tree-free policy at least as
+    good as depth-0 PPO's and no worse a tree; at 1 two of three tasks' deeper trees learned worse."""
     leaf_hidden: tuple[int, ...] = (256, 256)
     """Hidden sizes of the learned leaf head (leaf: learned)."""
     memory_budget_gb: float = 16.0
@@ -321,6 +323,19 @@ def _split_presets(data: dict[str, Any], source: str) -> tuple[dict[str, Any], d
     if not isinstance(presets, dict) or set(presets) - set(PRESETS):
         raise ConfigError(f"{source}: presets must be a mapping with keys among {list(PRESETS)}")
     return data, presets
+
+
+# A run's config.yaml holds every key of the code that wrote it. A key added later whose default is
+# not what that code did is read, where the file lacks it, as the value the run trained with.
+RUN_BACKFILL: dict[str, dict[str, Any]] = {
+    "tree": {"distill_coef": 0.0},  # distillation did not exist: the runs trained without it
+}
+
+
+def from_run_dict(data: dict[str, Any]) -> Config:
+    """`from_dict` of a run's ``config.yaml``: keys it lacks from `RUN_BACKFILL` take the value the
+    run trained with, not today's default."""
+    return from_dict(merge(RUN_BACKFILL, data))
 
 
 def from_dict(data: dict[str, Any]) -> Config:

@@ -267,7 +267,7 @@ def load_run_config(run_dir: pathlib.Path | str) -> config.Config:
     path = pathlib.Path(run_dir) / "config.yaml"
     if not path.is_file():
         raise RunError(f"{run_dir} is not a run directory (no config.yaml)")
-    return config.from_dict(config.read_yaml(path))
+    return config.from_run_dict(config.read_yaml(path))
 
 
 def prepare_run_dir(out: pathlib.Path, force: bool) -> None:

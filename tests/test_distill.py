@@ -22,8 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import yaml
 
-from stmax_mjx import config
+from stmax_mjx import config, train
 from stmax_mjx.ppo import PPO, gae
 
 pytestmark = pytest.mark.usefixtures("no_cache_writes")  # see tests/conftest.py
@@ -166,9 +167,18 @@ def test_coefficient_zero_never_reads_the_stored_logits():
     assert np.isnan(float(l2))  # a positive coefficient does read them
 
 
-def test_distill_coef_is_a_documented_key_off_by_default():
-    assert config.TreeConfig().distill_coef == 0.0
-    assert config.load("pendulum-swingup").tree.distill_coef == 0.0
+def test_distill_coef_is_a_documented_key_on_by_default(tmp_path):
+    assert config.TreeConfig().distill_coef == 0.1
+    assert config.load("pendulum-swingup").tree.distill_coef == 0.1
+    assert config.load("pendulum-swingup", overrides=["tree.distill_coef=0"]).tree.distill_coef == 0.0
     assert "cross-entropy" in config.field_docs()["tree.distill_coef"]
     with pytest.raises(config.ConfigError, match="tree.distill_coef: must be >= 0"):
         _cfg(distill_coef=-0.1)
+    # a run written before the key existed trained without distillation, and reads back so
+    data = config.to_dict(_cfg())
+    del data["tree"]["distill_coef"]
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(data))
+    assert train.load_run_config(tmp_path).tree.distill_coef == 0.0
+    data["tree"]["distill_coef"] = 0.5  # one that has it keeps its value
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(data))
+    assert train.load_run_config(tmp_path).tree.distill_coef == 0.5

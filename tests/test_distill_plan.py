@@ -145,3 +145,31 @@ def test_learning_table_shows_the_sample_and_tree_free_returns(capsys):
                                                "final proposal (tree-free)")}
     assert [cells[0][col[k]] for k in col] == ["0", "4.0 ± 0.5", "3.5 ± 0.5", "4.0 ± 0.5"]
     assert [cells[1][col[k]] for k in col] == ["0.5", "40.0 ± 1.0", "8.0 ± 2.0", "400.0 ± 3.0"]
+
+
+def test_commands_of_undistilled_tree_runs_pin_distillation_off():
+    """A results block's command reproduces its runs with today's defaults: tree runs trained at
+    distill_coef 0 (the default then) render with ``tree.distill_coef=0``; others as recorded."""
+    pin = report.pin_distill
+    cmd = "python benchmarks/learning.py cartpole-swingup --depths 0,1,3 --set eval.every=10 --out R"
+    assert pin(cmd, 0.0) == ("python benchmarks/learning.py cartpole-swingup --depths 0,1,3 --set "
+                             "tree.distill_coef=0 eval.every=10 --out R")
+    assert pin(cmd, 0.1) == cmd  # trained with distillation: today's default or its own flag
+    assert pin("python benchmarks/learning.py t --depths 1 --out R", 0.0) == (
+        "python benchmarks/learning.py t --depths 1 --set tree.distill_coef=0 --out R")
+    assert pin("python benchmarks/learning.py t --depths 2", 0.0) == (
+        "python benchmarks/learning.py t --depths 2 --set tree.distill_coef=0")
+    for same in ("python benchmarks/learning.py t --depths 0 --out R",  # no tree
+                 "python benchmarks/learning.py t --depths 1 --set tree.distill_coef=0 --out R",
+                 "python benchmarks/train_speed.py --depths 1"):
+        assert pin(same, 0.0) == same
+    # the committed undistilled tree runs' commands, as rendered, pin it; the distilled ones do not
+    docs = (ROOT / "docs" / "benchmarks.md").read_text()
+    assert ("--depths 0,1,3 --branching 8,2,2 --set tree.distill_coef=0 eval.every=10 --out "
+            "RUNS/cartpole-base`") in docs
+    assert "--set eval.every=10 tree.distill_coef=0.1 --out RUNS/cartpole-distill0.1`" in docs
+    # and every plan's jobs reproduce the committed undistilled runs
+    for plan in ("estimators", "estimators-gpu", "depth-gpu"):
+        for job, largs in gpu_plan.PLANS[plan]:
+            for cfg in learning.configs(learning.parser().parse_args(largs)):
+                assert cfg.tree.distill_coef == 0.0, (plan, job)

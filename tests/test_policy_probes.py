@@ -126,11 +126,13 @@ EVAL_AT = (0, 5, 20)
 
 
 @functools.cache
-def _learning_curve(depth: int):
-    """{iteration: (tree returns by mode, returns of the proposal alone)} of a bandit run."""
+def _learning_curve(depth: int, distill_coef: float = 0.0):
+    """{iteration: (tree returns by mode, returns of the proposal alone)} of a bandit run (without
+    distillation unless ``distill_coef``: the proposal then learns only through the tree)."""
     task = Bandit()
     branching = [8] if depth == 1 else [8, 2]
-    ppo = PPO(_cfg(depth, EVAL_AT[-1], branching=branching, beta_init=5.0), task=task)
+    ppo = PPO(_cfg(depth, EVAL_AT[-1], branching=branching, beta_init=5.0, distill_coef=distill_coef),
+              task=task)
     ts = jax.jit(ppo.init)(jax.random.key(0))
     step, evaluate = jax.jit(ppo.iteration), jax.jit(ppo.evaluate)
     curve = {}
@@ -157,6 +159,19 @@ def test_tree_policy_learns_the_bandit_and_beats_its_proposal(depth):
         tree, proposal = curve[it]
         assert 1 - tree["sample"] < 0.5 * (1 - proposal), it
     assert final["sample"] > curve[EVAL_AT[-1]][1] - 2e-3
+
+
+def test_distillation_moves_the_proposal_to_the_bandits_optimum_sooner():
+    """The default distillation (0.1) trains the proposal towards the tree's choices: alone, it is
+    nearer the optimum early in training than the proposal of the same run without it."""
+    coef = config.TreeConfig().distill_coef
+    assert coef > 0
+    on, off = _learning_curve(1, coef), _learning_curve(1, 0.0)
+    for it in EVAL_AT:
+        print(f"iteration {it}: proposal alone {on[it][1]:.4f} with distillation, {off[it][1]:.4f} without")
+    assert on[0][1] == off[0][1]  # the same initialisation
+    assert 1 - on[EVAL_AT[1]][1] < 0.5 * (1 - off[EVAL_AT[1]][1])
+    assert on[EVAL_AT[-1]][0]["sample"] > 0.99  # and the tree still learns the optimum
 
 
 # -- 3. pruning inside PPO ---------------------------------------------------------------------------

@@ -442,16 +442,16 @@ def test_candidate_entropy_coefficient_lowers_the_loss_by_its_entropy():
 
 
 def test_learn_beta_and_value_pg_decide_which_parameters_the_policy_gradient_reaches():
-    """With no value loss and no entropy bonus the loss is the policy loss alone: log beta gets a
-    gradient only with ``learn_beta``; the critic gets one only with ``leaf: value_pg`` (as the
-    leaf score), none with ``leaf: value``."""
+    """With no value loss, no entropy bonus and no distillation the loss is the policy loss alone:
+    log beta gets a gradient only with ``learn_beta``; the critic gets one only with ``leaf:
+    value_pg`` (as the leaf score), none with ``leaf: value``."""
     _, ts, mb = _collected("value")
     grads = {}
     for name, leaf, extra in (("value", "value", {}), ("value_pg", "value_pg", {}),
                               ("fixed_beta", "value", {"learn_beta": False})):
         ppo = PPO(config.from_dict({**TINY, "ppo": {**TINY["ppo"], "vf_coef": 0.0, "ent_coef": 0.0},
                                     "tree": {"depth": 2, "branching": [3, 2], "leaf": leaf,
-                                             "beta_init": 1.5, **extra}}))
+                                             "beta_init": 1.5, "distill_coef": 0.0, **extra}}))
         grads[name] = jax.jit(jax.grad(lambda p, b, ppo=ppo: ppo.loss(p, b)[0]))(ts.params, mb)
 
     def size(g):
