@@ -95,6 +95,7 @@ def bench_row(args: argparse.Namespace, depth: int, devices: int) -> dict[str, A
     per_decision = trainer.ppo.policy.training_task_steps_per_decision
     return {"task": cfg.task, "depth": depth,
             "branching": ",".join(map(str, cfg.tree.shape_branching())) if depth else "",
+            "distill_coef": cfg.tree.distill_coef if depth else 0.0,
             "devices": devices, "sharded_axis": trainer.sharded_axis, "envs": cfg.env.num_envs,
             "envs_per_device": args.envs_per_device, "steps": cfg.ppo.num_steps,
             "task_steps_per_decision": per_decision, "iteration_s": best,
