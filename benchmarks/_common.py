@@ -128,10 +128,25 @@ def measure(fns: dict[str, tuple[Callable, tuple]], repeats: int,
     return out
 
 
+def host_cpu() -> str:
+    """This process's CPU cores and model, e.g. ``2-core AMD EPYC``."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    model = platform.processor() or platform.machine()
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cores}-core {model}"
+
+
 def header(argv: Sequence[str] | None) -> dict[str, Any]:
     argv = sys.argv[1:] if argv is None else list(argv)
     return {
         "device": device_kind(),
+        "host": host_cpu(),
         "platform": jax.devices()[0].platform,
         "device_count": jax.device_count(),
         "jax": jax.__version__,
@@ -139,6 +154,17 @@ def header(argv: Sequence[str] | None) -> dict[str, Any]:
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "command": " ".join(["python", sys.argv[0], *map(shlex.quote, argv)]),
     }
+
+
+FORCE_HELP = "overwrite --out where it exists (without it an existing file is refused)"
+
+
+def claim_out(path: pathlib.Path, force: bool) -> pathlib.Path:
+    """``path``, the JSON a benchmark is about to write; refused (SystemExit, before any work)
+    where it exists and ``force`` is off, so that earlier results are never overwritten unasked."""
+    if path.exists() and not force:
+        raise SystemExit(f"{path} exists: pass --force to overwrite it, or choose another --out")
+    return path
 
 
 def write_json(path: pathlib.Path, payload: dict[str, Any]) -> None:

@@ -27,8 +27,10 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import jax  # noqa: E402
 from _common import (  # noqa: E402
     CPU_BATCH_SIZES,
+    FORCE_HELP,
     GPU_BATCH_SIZES,
     RESULTS,
+    claim_out,
     device_slug,
     finish,
     header,
@@ -99,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="timed runs of each, interleaved (the best is reported)")
     p.add_argument("--out", type=pathlib.Path, default=None,
                    help="JSON file (default: benchmarks/results/env_throughput-<device>.json)")
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
     args = p.parse_args(argv)
 
     names = parse_names(args.tasks, tasks.names())
@@ -106,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
         sizes = parse_ints(args.batch_sizes)
     else:
         sizes = list(GPU_BATCH_SIZES if on_accelerator() else CPU_BATCH_SIZES)
-    out = args.out or RESULTS / f"env_throughput-{device_slug()}.json"
+    out = claim_out(args.out or RESULTS / f"env_throughput-{device_slug()}.json", args.force)
     payload = {**header(argv), "steps": args.steps, "repeats": args.repeats, "rows": []}
     print(f"device: {payload['device']}  steps: {args.steps}  repeats: {args.repeats}", flush=True)
 

@@ -245,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
                         "compile, results differ from the optimised build's in the last bits")
     p.add_argument("--out", type=pathlib.Path, default=None,
                    help="JSON path (default: benchmarks/results/episode_divergence-<device>.json)")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite --out where it exists (without it an existing file is refused)")
     args = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")  # dm-control imports a GL backend; no display here
     if args.test_xla_flags:
@@ -257,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
         from mujoco.mjx._src import collision_driver
     mjx_functions = dict(collision_driver._COLLISION_FUNC)  # before tasks installs its own
 
-    from _common import RESULTS, device_slug, finish, header, parse_ints, parse_names, write_json
+    from _common import RESULTS, claim_out, device_slug, finish, header, parse_ints, parse_names, write_json
 
     import tasks
     from tasks import small_linalg
@@ -277,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"--episode-steps {args.episode_steps}: {name}'s episodes have "
                              f"{task.episode_length} steps")
     seeds = parse_ints(args.seeds)
-    out = args.out or RESULTS / f"episode_divergence-{device_slug()}.json"
+    out = claim_out(args.out or RESULTS / f"episode_divergence-{device_slug()}.json", args.force)
     payload = {**header(argv), "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": []}
     for name in names:
         for variant in variants:

@@ -96,13 +96,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-render", action="store_true", help="skip the checker's render check")
     p.add_argument("--out", type=pathlib.Path, default=None,
                    help="JSON path (default: benchmarks/results/gym_check_env-<device>.json)")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite --out where it exists (without it an existing file is refused)")
     args = p.parse_args(argv)
     if args.test_xla_flags:
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
     os.environ.setdefault("MUJOCO_GL", "egl")
 
     import jax
-    from _common import RESULTS, device_slug, finish, header, parse_names, write_json
+    from _common import RESULTS, claim_out, device_slug, finish, header, parse_names, write_json
 
     import tasks
     from tasks import small_linalg
@@ -117,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     names = parse_names(args.tasks, tasks.names())
     gl = None if args.no_render else _gl_error()
     render = not args.no_render and gl is None
-    out = args.out or RESULTS / f"gym_check_env-{device_slug()}.json"
+    out = claim_out(args.out or RESULTS / f"gym_check_env-{device_slug()}.json", args.force)
     payload = {**header(argv), "xla_flags": os.environ.get("XLA_FLAGS", ""),
                "compile_cache": args.compile_cache is not None, "render_check": render,
                **({"no_render_because": gl} if gl else {}), "rows": []}

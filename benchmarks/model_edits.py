@@ -24,7 +24,9 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 from _common import (  # noqa: E402
+    FORCE_HELP,
     RESULTS,
+    claim_out,
     device_slug,
     finish,
     header,
@@ -102,11 +104,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="timed runs of each variant, interleaved (the best is reported)")
     p.add_argument("--out", type=pathlib.Path, default=None,
                    help="JSON file (default: benchmarks/results/model_edits-<device>.json)")
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
     args = p.parse_args(argv)
 
     names = parse_names(args.tasks, tasks.names())
     batch = args.batch_size or (GPU_BATCH_SIZE if on_accelerator() else CPU_BATCH_SIZE)
-    out = args.out or RESULTS / f"model_edits-{device_slug()}.json"
+    out = claim_out(args.out or RESULTS / f"model_edits-{device_slug()}.json", args.force)
     payload = {**header(argv), "steps": args.steps, "repeats": args.repeats, "rows": []}
     print(f"device: {payload['device']}  batch: {batch}  steps: {args.steps}", flush=True)
 

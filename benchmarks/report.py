@@ -518,6 +518,27 @@ def train_speed_cpu(results: pathlib.Path) -> str:
                                 calls))
 
 
+SCALING_CPU = "cpu/scaling-cpu-2026-12-20.json"
+
+
+def scaling_cpu(results: pathlib.Path) -> str:
+    """The sharded training iteration on simulated CPU devices: `benchmarks/scaling.py`'s rows."""
+    srcs = Sources()
+    src, data = speed_run(results, SCALING_CPU)
+    src.note = src.note[:1].upper() + src.note[1:]
+    flags = read_json(results / SCALING_CPU).get("xla_flags")
+    if flags:
+        src.note = f"{src.note}; XLA_FLAGS `{flags}`" if src.note else f"XLA_FLAGS `{flags}`"
+    ref = srcs.ref(src)
+    rows = [[ref, r["task"], str(r["depth"]), r["branching"] or "-",
+             f"{r['distill_coef']:g}" if r["depth"] else "-", str(r["devices"]), str(r["envs"]),
+             num(r["decisions_per_s"]), num(r["env_steps_per_s"]), f"{r['efficiency']:.3f}",
+             f"{r['iteration_s']:.4f}", num(r["compile_s"], 1)] for r in data]
+    return block(srcs, markdown_table(
+        ["cmd", "task", "d", "branching", "`tree.distill_coef`", "devices", "E", "decisions/s",
+         "env steps/s", "efficiency", "iteration (s)", "compile (s)"], rows))
+
+
 def learning_gpu_depth0(results: pathlib.Path) -> str:
     """Depth 0 on the GPU: four tasks at 5 seeds, and cartpole-swingup at one seed with K=1 and K=10."""
     curves = {t: f"{GPU_D0}{t}-depth0" for t in ("cartpole-swingup", "pendulum-swingup", "walker-walk",
@@ -825,6 +846,7 @@ BLOCKS: dict[str, Callable[[pathlib.Path], str]] = {
     "tree-gpu": tree_gpu,
     "train-speed-gpu": train_speed_gpu,
     "train-speed-cpu": train_speed_cpu,
+    "scaling-cpu": scaling_cpu,
     "learning-gpu-depth0": learning_gpu_depth0,
     "learning-gpu-depth": learning_gpu_depth,
     "learning-cpu-depth": learning_cpu_depth,

@@ -42,7 +42,17 @@ if "--child" not in sys.argv:  # the parent only looks at the devices: leave the
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 import jax  # noqa: E402
-from _common import RESULTS, device_slug, finish, header, on_accelerator, parse_ints, write_json  # noqa: E402
+from _common import (  # noqa: E402
+    FORCE_HELP,
+    RESULTS,
+    claim_out,
+    device_slug,
+    finish,
+    header,
+    on_accelerator,
+    parse_ints,
+    write_json,
+)
 
 COLUMNS = (
     ("task", "task", ""),
@@ -153,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=5, help="timed iterations (the best is reported)")
     p.add_argument("--out", type=pathlib.Path, default=None,
                    help="JSON file (default: benchmarks/results/scaling-<device>.json)")
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
     p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.envs_per_device is None:
@@ -164,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     counts = parse_ints(args.devices)
     if not cpu and max(counts) > jax.device_count():
         print(f"note: {jax.device_count()} devices visible; counts above it fail", flush=True)
-    out = args.out or RESULTS / f"scaling-{device_slug()}.json"
+    out = claim_out(args.out or RESULTS / f"scaling-{device_slug()}.json", args.force)
     payload = {**header(argv), "task": args.task, "envs_per_device": args.envs_per_device,
                "repeats": args.repeats, "overrides": args.set,
                "xla_flags": _CHILD_ENV.get("XLA_FLAGS", ""), "rows": []}

@@ -55,7 +55,9 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 from _common import (  # noqa: E402
+    FORCE_HELP,
     RESULTS,
+    claim_out,
     device_slug,
     finish,
     header,
@@ -260,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--compile-cache", metavar="DIR", help="JAX persistent compilation cache directory")
     p.add_argument("--out", type=pathlib.Path, default=None,
                    help="JSON file (default: benchmarks/results/train_speed-<device>.json)")
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     phases = [x.strip() for x in args.phases.split(",") if x.strip()]
@@ -281,6 +284,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.compile_cache:
         enable_compile_cache(args.compile_cache)
     out = args.out or RESULTS / f"train_speed-{device_slug()}.json"
+    if not args.child:  # a variant's child writes nothing: its parent claimed the file
+        claim_out(out, args.force)
     payload = {**header(argv), "repeats": args.repeats, "loop": args.loop, "overrides": args.set,
                "rows": []}
     if not args.child:
@@ -307,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
 def run_variants(args, variants: list[tuple[str, dict[str, str]]], argv: list[str] | None) -> int:
     """The measurement once per variant (environment variables), each in a child process;
     speed-ups against the first variant's rows."""
-    out = args.out or RESULTS / f"train_speed-{device_slug()}.json"
+    out = claim_out(args.out or RESULTS / f"train_speed-{device_slug()}.json", args.force)
     payload = {**header(argv), "repeats": args.repeats, "loop": args.loop, "overrides": args.set,
                "variants": dict(variants), "rows": []}
     print(f"device: {payload['device']}  variants: {[v for v, _ in variants]}", flush=True)

@@ -55,9 +55,11 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from _common import (  # noqa: E402
+    FORCE_HELP,
     RESULTS,
     Precompiler,
     _actions,
+    claim_out,
     device_slug,
     header,
     on_accelerator,
@@ -292,6 +294,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="config overrides for every row, e.g. ppo.num_epochs=2")
     p.add_argument("--out", type=pathlib.Path, default=None,
                    help="JSON file (default: benchmarks/results/tree_throughput-<device>.json)")
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
     p.add_argument("--compile-cache", metavar="DIR", help="JAX persistent compilation cache directory")
     p.add_argument("--precompile", type=int, default=0, metavar="N",
                    help="compile the rows ahead in N child processes while earlier rows are timed "
@@ -309,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     envs = args.envs or (GPU_ENVS if on_accelerator() else CPU_ENVS)
     branchings = _parse_branchings(args.branchings)
     widths = parse_ints(args.max_widths)
-    out = args.out or RESULTS / f"tree_throughput-{device_slug()}.json"
+    out = claim_out(args.out or RESULTS / f"tree_throughput-{device_slug()}.json", args.force)
     payload = {**header(argv), "envs": envs, "repeats": args.repeats, "overrides": args.set,
                "rows": []}
     print(f"device: {payload['device']}  envs: {envs}  repeats: {args.repeats}", flush=True)

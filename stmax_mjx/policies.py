@@ -294,7 +294,7 @@ class TreePolicy(BasePolicy):
         cand_entropy = jnp.mean(softtreemax.entropy(dist))
         distill = distill_loss(record["logits"], density)
         bonus = self.cfg.tree.candidate_ent_coef * cand_entropy
-        if self.cfg.tree.distill_coef:  # at 0 the loss does not read the stored logits at all
+        if self.cfg.tree.distill_coef:  # at 0 the loss is only logged: nothing of it reaches the gradient
             bonus = bonus - self.cfg.tree.distill_coef * distill
         return Terms(log_prob=logp,
                      entropy=jnp.mean(networks.gaussian_entropy(std)),
