@@ -159,10 +159,12 @@ def header(argv: Sequence[str] | None) -> dict[str, Any]:
 FORCE_HELP = "overwrite --out where it exists (without it an existing file is refused)"
 
 
-def claim_out(path: pathlib.Path, force: bool) -> pathlib.Path:
-    """``path``, the JSON a benchmark is about to write; refused (SystemExit, before any work)
-    where it exists and ``force`` is off, so that earlier results are never overwritten unasked."""
-    if path.exists() and not force:
+def claim_out(args: Any, name: str) -> pathlib.Path:
+    """The JSON a benchmark is about to write: ``args.out``, else ``RESULTS/<name>-<device>.json``;
+    refused (SystemExit, before any work) where it exists and ``args.force`` is off, so that
+    earlier results are never overwritten unasked."""
+    path = args.out or RESULTS / f"{name}-{device_slug()}.json"
+    if path.exists() and not args.force:
         raise SystemExit(f"{path} exists: pass --force to overwrite it, or choose another --out")
     return path
 

@@ -29,9 +29,7 @@ from _common import (  # noqa: E402
     CPU_BATCH_SIZES,
     FORCE_HELP,
     GPU_BATCH_SIZES,
-    RESULTS,
     claim_out,
-    device_slug,
     finish,
     header,
     initial_states,
@@ -109,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         sizes = parse_ints(args.batch_sizes)
     else:
         sizes = list(GPU_BATCH_SIZES if on_accelerator() else CPU_BATCH_SIZES)
-    out = claim_out(args.out or RESULTS / f"env_throughput-{device_slug()}.json", args.force)
+    out = claim_out(args, "env_throughput")
     payload = {**header(argv), "steps": args.steps, "repeats": args.repeats, "rows": []}
     print(f"device: {payload['device']}  steps: {args.steps}  repeats: {args.repeats}", flush=True)
 

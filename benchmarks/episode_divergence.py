@@ -259,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
         from mujoco.mjx._src import collision_driver
     mjx_functions = dict(collision_driver._COLLISION_FUNC)  # before tasks installs its own
 
-    from _common import RESULTS, claim_out, device_slug, finish, header, parse_ints, parse_names, write_json
+    from _common import claim_out, finish, header, parse_ints, parse_names, write_json
 
     import tasks
     from tasks import small_linalg
@@ -279,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"--episode-steps {args.episode_steps}: {name}'s episodes have "
                              f"{task.episode_length} steps")
     seeds = parse_ints(args.seeds)
-    out = claim_out(args.out or RESULTS / f"episode_divergence-{device_slug()}.json", args.force)
+    out = claim_out(args, "episode_divergence")
     payload = {**header(argv), "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": []}
     for name in names:
         for variant in variants:

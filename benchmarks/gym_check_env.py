@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
 
     import jax
-    from _common import RESULTS, claim_out, device_slug, finish, header, parse_names, write_json
+    from _common import claim_out, finish, header, parse_names, write_json
 
     import tasks
     from tasks import small_linalg
@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     names = parse_names(args.tasks, tasks.names())
     gl = None if args.no_render else _gl_error()
     render = not args.no_render and gl is None
-    out = claim_out(args.out or RESULTS / f"gym_check_env-{device_slug()}.json", args.force)
+    out = claim_out(args, "gym_check_env")
     payload = {**header(argv), "xla_flags": os.environ.get("XLA_FLAGS", ""),
                "compile_cache": args.compile_cache is not None, "render_check": render,
                **({"no_render_because": gl} if gl else {}), "rows": []}

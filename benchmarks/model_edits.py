@@ -25,9 +25,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import jax  # noqa: E402
 from _common import (  # noqa: E402
     FORCE_HELP,
-    RESULTS,
     claim_out,
-    device_slug,
     finish,
     header,
     initial_states,
@@ -109,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
 
     names = parse_names(args.tasks, tasks.names())
     batch = args.batch_size or (GPU_BATCH_SIZE if on_accelerator() else CPU_BATCH_SIZE)
-    out = claim_out(args.out or RESULTS / f"model_edits-{device_slug()}.json", args.force)
+    out = claim_out(args, "model_edits")
     payload = {**header(argv), "steps": args.steps, "repeats": args.repeats, "rows": []}
     print(f"device: {payload['device']}  batch: {batch}  steps: {args.steps}", flush=True)
 

@@ -44,9 +44,7 @@ if "--child" not in sys.argv:  # the parent only looks at the devices: leave the
 import jax  # noqa: E402
 from _common import (  # noqa: E402
     FORCE_HELP,
-    RESULTS,
     claim_out,
-    device_slug,
     finish,
     header,
     on_accelerator,
@@ -175,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     counts = parse_ints(args.devices)
     if not cpu and max(counts) > jax.device_count():
         print(f"note: {jax.device_count()} devices visible; counts above it fail", flush=True)
-    out = claim_out(args.out or RESULTS / f"scaling-{device_slug()}.json", args.force)
+    out = claim_out(args, "scaling")
     payload = {**header(argv), "task": args.task, "envs_per_device": args.envs_per_device,
                "repeats": args.repeats, "overrides": args.set,
                "xla_flags": _CHILD_ENV.get("XLA_FLAGS", ""), "rows": []}

@@ -56,9 +56,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import jax  # noqa: E402
 from _common import (  # noqa: E402
     FORCE_HELP,
-    RESULTS,
     claim_out,
-    device_slug,
     finish,
     header,
     initial_states,
@@ -283,9 +281,7 @@ def main(argv: list[str] | None = None) -> int:
         return run_variants(args, variants, argv)
     if args.compile_cache:
         enable_compile_cache(args.compile_cache)
-    out = args.out or RESULTS / f"train_speed-{device_slug()}.json"
-    if not args.child:  # a variant's child writes nothing: its parent claimed the file
-        claim_out(out, args.force)
+    out = None if args.child else claim_out(args, "train_speed")  # a variant's child writes nothing
     payload = {**header(argv), "repeats": args.repeats, "loop": args.loop, "overrides": args.set,
                "rows": []}
     if not args.child:
@@ -312,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
 def run_variants(args, variants: list[tuple[str, dict[str, str]]], argv: list[str] | None) -> int:
     """The measurement once per variant (environment variables), each in a child process;
     speed-ups against the first variant's rows."""
-    out = claim_out(args.out or RESULTS / f"train_speed-{device_slug()}.json", args.force)
+    out = claim_out(args, "train_speed")
     payload = {**header(argv), "repeats": args.repeats, "loop": args.loop, "overrides": args.set,
                "variants": dict(variants), "rows": []}
     print(f"device: {payload['device']}  variants: {[v for v, _ in variants]}", flush=True)

@@ -56,11 +56,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from _common import (  # noqa: E402
     FORCE_HELP,
-    RESULTS,
     Precompiler,
     _actions,
     claim_out,
-    device_slug,
     header,
     on_accelerator,
     parse_ints,
@@ -312,7 +310,7 @@ def main(argv: list[str] | None = None) -> int:
     envs = args.envs or (GPU_ENVS if on_accelerator() else CPU_ENVS)
     branchings = _parse_branchings(args.branchings)
     widths = parse_ints(args.max_widths)
-    out = claim_out(args.out or RESULTS / f"tree_throughput-{device_slug()}.json", args.force)
+    out = claim_out(args, "tree_throughput")
     payload = {**header(argv), "envs": envs, "repeats": args.repeats, "overrides": args.set,
                "rows": []}
     print(f"device: {payload['device']}  envs: {envs}  repeats: {args.repeats}", flush=True)

@@ -13,7 +13,7 @@ import pytest
 BENCH = pathlib.Path(__file__).resolve().parents[1] / "benchmarks"
 sys.path.insert(0, str(BENCH))
 
-# imported in this process: none of them sets process-wide state at import or before the check
+# imported in this process: none of them changes its JAX or GL set-up before the check
 IN_PROCESS = ("env_throughput", "model_edits", "scaling", "train_speed", "tree_throughput")
 # these set MUJOCO_GL before importing dm-control: run apart so that this process keeps its own
 SUBPROCESS = ("episode_divergence", "gym_check_env")
