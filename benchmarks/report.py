@@ -10,17 +10,27 @@ A table sits in a doc between two marker comments; the script owns what is betwe
     <!-- /report -->
 
 ``NAME`` is a key of `BLOCKS`. Each block starts with the numbered commands that produced its data,
-each with its card (device kind), JAX version and date; its tables refer to them by number. The data:
+each with its card (device kind), JAX version and date; its tables refer to them by number.
 
-* speed benchmarks (`env_throughput.py`, `tree_throughput.py`, `train_speed.py`, ...): the JSON they
-  write, a header (``device``, ``jax``, ``date``, ``command``) and ``rows``. A row with a
-  ``superseded`` note is kept in the file but not rendered. ``cpu/speed-cpu-*.json`` holds several such
-  runs under ``runs`` (figures transcribed from the docs of runs whose own JSON was not kept).
-* learning runs (`learning.py`, `stmax train`): one folder per run (``config.yaml``,
-  ``metrics.jsonl``, ``summary.json`` where the run completed; ``eval.csv`` and ``metrics.csv`` for a
-  run whose ``metrics.jsonl`` was lost), and a ``meta.json`` in the folder above with the card, host,
-  JAX version and each run's date and command (``{"runs": {"<run folder>": {"date", "command",
-  "note"}}}``).
+The script names no results folder: it finds every ``manifest.json`` under the results folder, and
+a manifest says what its folder holds and which blocks render it::
+
+    {"card": "NVIDIA H100 80GB HBM3" | "cpu", "host": "host CPU", "jax": "0.11.2",
+     "date": "...", "note": "...",                      # optional: defaults for every run
+     "render": [{"block": "distill"}],                  # optional: the whole folder renders in a block
+     "runs": {"<path below the folder>": {"date": "...", "command": "...", "note": "...",
+                                          "render": [{"block": "NAME", "order": 1, ...}]}}}
+
+A run is a learning run's folder (``config.yaml``, ``metrics.jsonl``: one line per iteration and per
+evaluation; ``summary.json`` where the run completed) or a speed benchmark's JSON
+(``env_throughput.py``, ``tree_throughput.py``, ...; ``FILE.json#NAME`` for one run of a file that
+holds several under ``runs``). A speed JSON describes itself: its header (``device``, ``host``,
+``jax``, ``date``, ``command``) gives the card, host, JAX version, date and command, and its
+``rows`` the figures (a row with a ``superseded`` note is kept but not rendered); its manifest entry
+holds only ``render``. Each ``render`` entry places the run in one block: ``order`` sorts the
+block's runs; the other keys are the block's own (``group``, ``column``, ``row``, ``label``,
+``table``, ``max_steps``; see each block's function). The command is shown as the manifest records
+it.
 
 Returns are the deterministic evaluation (``mode: mean``): mean ± std over seeds of each seed's mean
 return. The script needs no JAX; it reads files only.
@@ -29,7 +39,6 @@ return. The script needs no JAX; it reads files only.
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import json
 import math
@@ -45,6 +54,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 DOCS = (ROOT / "docs" / "benchmarks.md", ROOT / "README.md")
 MIB = 2**20
+MANIFEST = "manifest.json"
 _BLOCK = re.compile(r"(<!-- report:([\w.-]+) -->\n)(.*?)(<!-- /report -->)", re.S)
 
 
@@ -105,20 +115,6 @@ def read_json(path: pathlib.Path) -> Any:
         raise ReportError(f"{path}: not JSON ({e})") from None
 
 
-def pin_distill(command: str, distill_coef: float) -> str:
-    """``command`` as it reproduces its runs with today's defaults. Tree runs trained without
-    distillation (``tree.distill_coef`` 0, the default before it became 0.1, or a config that
-    predates the key) get ``tree.distill_coef=0`` added where their command trains a tree and
-    does not set it."""
-    import gpu_plan
-
-    depths = re.search(r"--depths (\S+)", command)
-    if (distill_coef or "learning.py" not in command or not depths
-            or not any(d.strip() not in ("", "0") for d in depths.group(1).split(","))):
-        return command
-    return " ".join(gpu_plan.distill_off(command.split()))
-
-
 @dataclasses.dataclass
 class Source:
     """One command and what it ran on: the numbered entries at the top of a block."""
@@ -140,10 +136,12 @@ class Source:
         return f"{text}. {self.note}" if self.note else text
 
 
-def speed_run(results: pathlib.Path, rel: str, name: str | None = None) -> tuple[Source, list[dict]]:
-    """The header and rendered rows of a speed benchmark's JSON (``name``: one run of a ``runs`` file)."""
+def speed_run(results: pathlib.Path, rel: str) -> tuple[Source, list[dict]]:
+    """The header and rendered rows of a speed benchmark's JSON (``FILE.json#NAME``: one run of a
+    file that holds several under ``runs``)."""
+    rel, _, name = rel.partition("#")
     data = read_json(results / rel)
-    if name is not None:
+    if name:
         if name not in data.get("runs", {}):
             raise ReportError(f"{results / rel}: no run {name!r}")
         data = data["runs"][name]
@@ -162,6 +160,72 @@ class Eval:
     mean: float
     std: float
     per_seed: list[float] | None
+
+
+def read_jsonl(path: pathlib.Path) -> list[dict]:
+    try:
+        return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    except FileNotFoundError:
+        raise ReportError(f"{path} not found") from None
+    except json.JSONDecodeError as e:
+        raise ReportError(f"{path}: not JSON lines ({e})") from None
+
+
+def to_eval(r: dict) -> Eval:
+    """An evaluation row: mean ± population std over the seeds' means (``per_seed_mean``); a row
+    without per-seed means gives its ``return_mean`` and ``seed_std``."""
+    seeds = r.get("per_seed_mean")
+    if seeds:
+        m = sum(seeds) / len(seeds)
+        s = math.sqrt(sum((x - m) ** 2 for x in seeds) / len(seeds))
+    else:
+        m, s = float(r["return_mean"]), float(r["seed_std"])
+    return Eval(int(r["env_steps"]), float(r["time"]), m, s, seeds)
+
+
+def source(man: dict, run: dict, where: pathlib.Path) -> Source:
+    """A run's `Source` from its manifest entry, with the manifest's top level as defaults."""
+    try:
+        return Source(run["command"], man["card"], man["jax"], run.get("date", man.get("date", "")),
+                      man.get("host", ""), run.get("note", man.get("note", "")))
+    except KeyError as e:
+        raise ReportError(f"{where}: no {e}") from None
+
+
+@dataclasses.dataclass
+class Entry:
+    """One ``render`` entry of a manifest: a run (``rel``, below the results folder) placed in a block."""
+
+    rel: str
+    spec: dict
+
+    def __getitem__(self, key: str) -> Any:
+        return self.spec[key]
+
+    def get(self, key: str, default: Any = None) -> Any:
+        return self.spec.get(key, default)
+
+
+def manifests(results: pathlib.Path) -> list[tuple[pathlib.Path, dict]]:
+    """Every manifest under ``results`` (folder, contents), in path order."""
+    return [(p.parent, read_json(p)) for p in sorted(results.rglob(MANIFEST))]
+
+
+def entries(results: pathlib.Path, block: str) -> list[Entry]:
+    """The runs that the manifests place in ``block``, sorted by their ``order``."""
+    out = []
+    for folder, man in manifests(results):
+        base = folder.relative_to(results).as_posix()
+        for key, run in man.get("runs", {}).items():
+            out += [Entry(f"{base}/{key}", spec) for spec in run.get("render", []) if spec["block"] == block]
+    return sorted(out, key=lambda e: e.get("order", 0))
+
+
+def folders(results: pathlib.Path, block: str) -> list[tuple[str, dict]]:
+    """The folders whose manifest places the whole folder in ``block``: (folder below ``results``,
+    manifest)."""
+    return [(folder.relative_to(results).as_posix() + "/", man) for folder, man in manifests(results)
+            if any(spec["block"] == block for spec in man.get("render", []))]
 
 
 class Run:
@@ -188,45 +252,25 @@ class Run:
         self.source = self._source(results)
 
     def _metrics(self) -> tuple[list[Eval], list[dict]]:
-        jsonl = self.dir / "metrics.jsonl"
-        if jsonl.is_file():
-            rows = [json.loads(line) for line in jsonl.read_text().splitlines() if line.strip()]
-            evals = [r for r in rows if r["kind"] == "eval"]
-            trains = [r for r in rows if r["kind"] == "train"]
-        elif (self.dir / "eval.csv").is_file():  # a run whose metrics.jsonl did not come back
-            evals = list(csv.DictReader((self.dir / "eval.csv").open()))
-            path = self.dir / "metrics.csv"
-            trains = [{k: float(v) for k, v in r.items() if k != "kind"}
-                      for r in csv.DictReader(path.open())] if path.is_file() else []
-        else:
-            raise ReportError(f"{self.dir}: no metrics.jsonl (nor eval.csv)")
-        out = []
-        for r in evals:
-            if r["mode"] != "mean":
-                continue
-            seeds = r.get("per_seed_mean")
-            if seeds:
-                m = sum(seeds) / len(seeds)
-                s = math.sqrt(sum((x - m) ** 2 for x in seeds) / len(seeds))
-            else:  # eval.csv: the same mean and std over seeds, without the per-seed values
-                m, s = float(r["return_mean"]), float(r["seed_std"])
-            out.append(Eval(int(float(r["env_steps"])), float(r["time"]), m, s, seeds))
-        return out, trains
+        self.rows = read_jsonl(self.dir / "metrics.jsonl")
+        trains = [r for r in self.rows if r["kind"] == "train"]
+        return self.mode_evals("mean"), trains
+
+    def mode_evals(self, mode: str) -> list[Eval]:
+        """The evaluations of one mode (``mean``, ``sample``, ``proposal``), in their order."""
+        return [to_eval(r) for r in self.rows if r["kind"] == "eval" and r["mode"] == mode]
 
     def _source(self, results: pathlib.Path) -> Source:
         for parent in self.dir.parents:
-            path = parent / "meta.json"
-            if path.is_file():
-                meta = read_json(path)
+            if (parent / MANIFEST).is_file():
+                man = read_json(parent / MANIFEST)
                 key = self.dir.relative_to(parent).as_posix()
-                if key not in meta.get("runs", {}):
-                    raise ReportError(f"{path} says nothing of run {key}")
-                r = meta["runs"][key]
-                return Source(pin_distill(r["command"], self.distill_coef), meta["card"], meta["jax"],
-                              r["date"], meta.get("host", ""), r.get("note", ""))
+                if key not in man.get("runs", {}):
+                    raise ReportError(f"{parent / MANIFEST} says nothing of run {key}")
+                return source(man, man["runs"][key], parent / MANIFEST)
             if parent == results:
                 break
-        raise ReportError(f"{self.dir}: no meta.json above it")
+        raise ReportError(f"{self.dir}: no {MANIFEST} above it")
 
     @property
     def name(self) -> str:
@@ -274,25 +318,8 @@ class Run:
 
     def final_sample(self) -> Eval | None:
         """The last evaluation of the stochastic policy (mode ``sample``), mean and std over seeds."""
-        rows = self._eval_rows("sample")
-        if not rows:
-            return None
-        r = rows[-1]
-        seeds = r.get("per_seed_mean")
-        if seeds:
-            m = sum(seeds) / len(seeds)
-            s = math.sqrt(sum((x - m) ** 2 for x in seeds) / len(seeds))
-        else:
-            m, s = float(r["return_mean"]), float(r["seed_std"])
-        return Eval(int(float(r["env_steps"])), float(r["time"]), m, s, seeds)
-
-    def _eval_rows(self, mode: str) -> list[dict]:
-        jsonl = self.dir / "metrics.jsonl"
-        if jsonl.is_file():
-            rows = [json.loads(line) for line in jsonl.read_text().splitlines() if line.strip()]
-        else:
-            rows = list(csv.DictReader((self.dir / "eval.csv").open()))
-        return [r for r in rows if r.get("kind", "eval") == "eval" and r.get("mode") == mode]
+        rows = self.mode_evals("sample")
+        return rows[-1] if rows else None
 
 
 # --------------------------------------------------------------------------------------------- tables
@@ -387,7 +414,7 @@ def index_table(results: pathlib.Path, columns: dict[str, str]) -> list[str]:
     return markdown_table(["evaluation", *(f"{t}: return (env steps, time)" for t in columns)], rows)
 
 
-def block(srcs: Sources, *tables: list[str]) -> str:
+def block_text(srcs: Sources, *tables: list[str]) -> str:
     out = srcs.lines()
     for t in tables:
         out += ["", *t]
@@ -396,60 +423,60 @@ def block(srcs: Sources, *tables: list[str]) -> str:
 
 # --------------------------------------------------------------------------------------------- blocks
 
-SPEED_CPU = "cpu/speed-cpu-2026-12-14.json"
-GPU_D0 = "gpu/learning-h100-2026-12-14/"  # depth 0 (5 seeds), cartpole-swingup depth 1, one seed (K=1)
-GPU_15 = "gpu/learning-h100-2026-12-15/"  # the README's GPU run, one seed with K=10
-GPU_WALKER = "gpu/learning-h100-2026-12-15-walker/"
-GPU_DEPTH = "gpu/learning-h100-2026-12-15-depth/"
-CPU_C = "cpu/learning-cpu-2026-12-15/"  # cartpole-swingup, pendulum-swingup
-CPU_CHEETAH = "cpu/learning-cpu-2026-12-15-cheetah/"
-CPU_WALKER = "cpu/learning-cpu-2026-12-15-walker/"
+def one(results: pathlib.Path, block: str, **match: Any) -> Entry:
+    """The one run that the manifests place in ``block`` (with ``match``'s keys equal)."""
+    found = [e for e in entries(results, block) if all(e.get(k) == v for k, v in match.items())]
+    if len(found) != 1:
+        what = ", ".join(f"{k}={v}" for k, v in match.items())
+        raise ReportError(f"{len(found)} runs for block {block}{' (' + what + ')' if what else ''} in the "
+                          f"manifests under {results} (want one)")
+    return found[0]
 
 
-def _env_table(results: pathlib.Path, rels: Sequence[str]) -> str:
+def some(results: pathlib.Path, block: str, **match: Any) -> list[Entry]:
+    found = [e for e in entries(results, block) if all(e.get(k) == v for k, v in match.items())]
+    if not found:
+        raise ReportError(f"no run for block {block} in the manifests under {results}")
+    return found
+
+
+def _env_table(results: pathlib.Path, block: str) -> str:
     srcs, rows = Sources(), []
-    for rel in rels:
-        src, data = speed_run(results, rel)
+    for e in some(results, block):
+        src, data = speed_run(results, e.rel)
         ref = srcs.ref(src)
         rows += [[ref, r["task"], str(r["batch_size"]), str(r["n_substeps"]), num(r["task_sps"]),
                   num(r["mjx_sps"]), f"{r['ratio']:.3f}", f"{r['task_compile_s']:.1f}",
                   f"{r['mjx_compile_s']:.1f}"] for r in data]
-    return block(srcs, markdown_table(
+    return block_text(srcs, markdown_table(
         ["cmd", "task", "batch", "substeps", "task steps/s", "mjx steps/s (x substeps)", "ratio task/mjx",
          "compile task (s)", "compile mjx (s)"], rows))
 
 
 def env_gpu(results: pathlib.Path) -> str:
-    return _env_table(results, ("gpu/env_throughput-h100-2026-12-14b.json",
-                                "gpu/env_throughput-h100-2026-12-14.json"))
-
-
-ENV_CPU = ("cpu/env_throughput-new-tasks-2026-12-16.json",
-           "cpu/env_throughput-swimmer-xla-cpu-fusion-emitters-off-2026-12-16.json",
-           "cpu/env_throughput-swimmer15-2026-12-16.json",
-           "cpu/env_throughput-fish-manipulator-humanoid-2026-12-16.json",
-           "cpu/env_throughput-humanoid-2026-12-16.json")
+    """`env_throughput.py` on a GPU: one row per task and batch, files in their ``order``."""
+    return _env_table(results, "env-gpu")
 
 
 def env_cpu(results: pathlib.Path) -> str:
-    """The new tasks' CPU rows, as `env_gpu` renders the GPU ones."""
-    return _env_table(results, ENV_CPU)
+    """The CPU rows, as `env_gpu` renders the GPU ones."""
+    return _env_table(results, "env-cpu")
 
 
 def model_edits_cpu(results: pathlib.Path) -> str:
     srcs = Sources()
-    src, data = speed_run(results, SPEED_CPU, "model_edits")
+    src, data = speed_run(results, one(results, "model-edits-cpu").rel)
     ref = srcs.ref(src)
     rows = [[ref, r["task"], f"`{r['edit']}`", str(r["batch_size"]), num(r["with_sps"]),
              num(r["without_sps"]), f"{r['speedup']:.2f}"] for r in data]
-    return block(srcs, markdown_table(["cmd", "task", "edit", "batch", "steps/s with all edits",
-                                       "steps/s without this edit", "speed-up from the edit"], rows))
+    return block_text(srcs, markdown_table(["cmd", "task", "edit", "batch", "steps/s with all edits",
+                                            "steps/s without this edit", "speed-up from the edit"], rows))
 
 
 def tree_gpu(results: pathlib.Path) -> str:
     srcs, rows = Sources(), []
-    for rel in ("gpu/tree_throughput-h100-2026-12-15.json", "gpu/tree_throughput-h100-2026-12-15b.json"):
-        src, data = speed_run(results, rel)
+    for e in some(results, "tree-gpu"):
+        src, data = speed_run(results, e.rel)
         ref = srcs.ref(src)
         for r in data:
             tree = "edges" in r  # the depth-0 row times training only
@@ -461,7 +488,7 @@ def tree_gpu(results: pathlib.Path) -> str:
                          num(r.get("train_dps")), num(r["expand_bytes"] / MIB, 1) if tree else "-",
                          num(r["iteration_bytes"] / MIB, 1) if "iteration_bytes" in r else "-",
                          num(r["device_peak_bytes"] / MIB, 1)])
-    return block(srcs, markdown_table(
+    return block_text(srcs, markdown_table(
         ["cmd", "d", "branching", "max width", "level widths", "edges / decision", "tree edges/s",
          "bare mjx edges/s", "ratio", "train decisions/s", "expand MiB", "iteration MiB",
          "device peak MiB (running max)"], rows))
@@ -471,9 +498,11 @@ PHASES = ("physics", "collect", "update", "iteration", "loop", "overlap")
 
 
 def train_speed_gpu(results: pathlib.Path) -> str:
+    """``table: profile``: the profiled run (its phases and heaviest kernels); ``table: variants``:
+    the runs of ``--variants``."""
     srcs = Sources()
-    src, (prof,) = speed_run(results, "gpu/train_speed-h100-2026-12-14.json")
-    src2, variants = speed_run(results, "gpu/train_speed-h100-2026-12-14-xla.json")
+    src, (prof,) = speed_run(results, one(results, "train-speed-gpu", table="profile").rel)
+    src2, variants = speed_run(results, one(results, "train-speed-gpu", table="variants").rel)
     rows = []
     for ref, label, r in [(srcs.ref(src), "default (profiled)", prof),
                           *((srcs.ref(src2), f"`{v['xla_flags']}`" if v["xla_flags"] else "default", v)
@@ -486,47 +515,47 @@ def train_speed_gpu(results: pathlib.Path) -> str:
         name = re.sub(r"^void |\(anonymous namespace\)::", "", k["name"]).split("(")[0].split("<")[0]
         name = name[:48] + "..." if len(name) > 48 else name
         kernels.append([f"{k['s_per_iteration'] * 1e3:.2f}", num(k["calls_per_iteration"]), f"`{name}`"])
-    return block(srcs, markdown_table(
+    return block_text(srcs, markdown_table(
         ["cmd", "variant", *(f"{k} ms" for k in PHASES[:4]), "loop ms/iter", "overlap ms/iter",
          "iteration env steps/s", "overlap env steps/s", "kernels/iter", "device peak MiB"], rows),
         markdown_table(["kernel ms / iteration (cmd 1)", "launches / iteration", "kernel"], kernels))
 
 
 def train_speed_cpu(results: pathlib.Path) -> str:
+    """``table: phases`` (the phases by seeds), ``scan`` (``--loop`` runs with the scan phase) and
+    ``calls`` (`stmax train` by ``train.iterations_per_call``)."""
     srcs = Sources()
-    src, data = speed_run(results, SPEED_CPU, "train_speed")
+    src, data = speed_run(results, one(results, "train-speed-cpu", table="phases").rel)
     ref = srcs.ref(src)
     phases = [[ref, str(r["seeds"]), str(r["envs"]), *(num(r[f"{k}_ms"], 1) for k in PHASES),
                num(r["iteration_sps"])] for r in data]
     scans = []
-    for name in ("train_speed_scan_loop5", "train_speed_scan_loop10"):
-        src, data = speed_run(results, SPEED_CPU, name)
+    for e in some(results, "train-speed-cpu", table="scan"):
+        src, data = speed_run(results, e.rel)
         ref = srcs.ref(src)
         scans += [[ref, str(r["loop"]), *(num(r.get(f"{k}_ms"), 1)
                                           for k in ("iteration", "chain", "loop", "overlap", "scan")),
                    num(r["scan_sps"])] for r in data]
-    src, data = speed_run(results, SPEED_CPU, "train_iterations_per_call")
+    src, data = speed_run(results, one(results, "train-speed-cpu", table="calls").rel)
     ref = srcs.ref(src)
     calls = [[ref, str(r["iterations_per_call"]), num(r["steps_per_s"]), num(r["first_call_s"], 1)]
              for r in data]
-    return block(srcs,
-                 markdown_table(["cmd", "seeds", "envs per seed", *(f"{k} ms" for k in PHASES[:4]),
-                                 "loop ms/iter", "overlap ms/iter", "iteration env steps/s"], phases),
-                 markdown_table(["cmd", "--loop", "iteration ms", "chain ms/iter", "loop ms/iter",
-                                 "overlap ms/iter", "scan ms/iter", "scan env steps/s"], scans),
-                 markdown_table(["cmd", "K (train.iterations_per_call)", "env steps/s", "first call (s)"],
-                                calls))
-
-
-SCALING_CPU = "cpu/scaling-cpu-2026-12-20.json"
+    return block_text(srcs,
+                      markdown_table(["cmd", "seeds", "envs per seed", *(f"{k} ms" for k in PHASES[:4]),
+                                      "loop ms/iter", "overlap ms/iter", "iteration env steps/s"], phases),
+                      markdown_table(["cmd", "--loop", "iteration ms", "chain ms/iter", "loop ms/iter",
+                                      "overlap ms/iter", "scan ms/iter", "scan env steps/s"], scans),
+                      markdown_table(["cmd", "K (train.iterations_per_call)", "env steps/s",
+                                      "first call (s)"], calls))
 
 
 def scaling_cpu(results: pathlib.Path) -> str:
     """The sharded training iteration on simulated CPU devices: `benchmarks/scaling.py`'s rows."""
     srcs = Sources()
-    src, data = speed_run(results, SCALING_CPU)
+    rel = one(results, "scaling-cpu").rel
+    src, data = speed_run(results, rel)
     src.note = src.note[:1].upper() + src.note[1:]
-    flags = read_json(results / SCALING_CPU).get("xla_flags")
+    flags = read_json(results / rel).get("xla_flags")
     if flags:
         src.note = f"{src.note}; XLA_FLAGS `{flags}`" if src.note else f"XLA_FLAGS `{flags}`"
     ref = srcs.ref(src)
@@ -534,68 +563,51 @@ def scaling_cpu(results: pathlib.Path) -> str:
              f"{r['distill_coef']:g}" if r["depth"] else "-", str(r["devices"]), str(r["envs"]),
              num(r["decisions_per_s"]), num(r["env_steps_per_s"]), f"{r['efficiency']:.3f}",
              f"{r['iteration_s']:.4f}", num(r["compile_s"], 1)] for r in data]
-    return block(srcs, markdown_table(
+    return block_text(srcs, markdown_table(
         ["cmd", "task", "d", "branching", "`tree.distill_coef`", "devices", "E", "decisions/s",
          "env steps/s", "efficiency", "iteration (s)", "compile (s)"], rows))
 
 
 def learning_gpu_depth0(results: pathlib.Path) -> str:
-    """Depth 0 on the GPU: four tasks at 5 seeds, and cartpole-swingup at one seed with K=1 and K=10."""
-    curves = {t: f"{GPU_D0}{t}-depth0" for t in ("cartpole-swingup", "pendulum-swingup", "walker-walk",
-                                                  "cheetah-run")}
-    runs = [*curves.values(), GPU_WALKER + "walker-walk-depth0"]  # the second walker run gives the memory
-    curves["1 seed, K=1"] = GPU_D0 + "one-seed/cartpole-swingup-depth0"
-    curves["1 seed, K=10"] = GPU_15 + "one-seed-k10/cartpole-swingup-depth0"
+    """Depth 0 on the GPU: a runs table of every run, in ``order``, and the evaluations side by side
+    of the runs with a ``column`` (its title)."""
+    found = some(results, "learning-gpu-depth0")
     srcs = Sources()
-    table = runs_table([Run(results, rel) for rel in [*runs, *list(curves.values())[4:]]], srcs)
-    return block(srcs, table, index_table(results, curves))
+    table = runs_table([Run(results, e.rel) for e in found], srcs)
+    columns = {e["column"]: e.rel for e in found if e.get("column")}
+    return block_text(srcs, table, index_table(results, columns))
+
+
+def _groups(found: Sequence[Entry]) -> list[Group]:
+    """Curve-table groups from render entries: ``group`` (row label), ``column`` (its title),
+    ``max_steps`` (optional), in the entries' order."""
+    groups: dict[str, Group] = {}
+    for e in found:
+        g = groups.setdefault(e["group"], Group(e["group"], {}, e.get("max_steps", math.inf)))
+        g.columns.setdefault(e["column"], []).append(e.rel)
+    return list(groups.values())
 
 
 def _by_depth(results: pathlib.Path, groups: Sequence[Group], memory: bool = True) -> str:
     titles = list(dict.fromkeys(t for g in groups for t in g.columns))
     srcs = Sources()
     runs = [Run(results, rel) for g in groups for t in titles for rel in g.columns.get(t, [])]
-    return block(srcs, runs_table(runs, srcs, memory), curve_table(results, groups, titles))
+    return block_text(srcs, runs_table(runs, srcs, memory), curve_table(results, groups, titles))
 
 
 def learning_gpu_depth(results: pathlib.Path) -> str:
-    cartpole = {"depth 0": [GPU_D0 + "cartpole-swingup-depth0-short", GPU_D0 + "cartpole-swingup-depth0"],
-                "depth 1 (8)": [GPU_D0 + "cartpole-swingup-depth1"],
-                "depth 2 (8x2)": [GPU_DEPTH + "cartpole-swingup-depth2"],
-                "depth 3 (8x2x2)": [GPU_DEPTH + "cartpole-swingup-depth3"]}
-    pendulum = {"depth 0": [GPU_D0 + "pendulum-swingup-depth0"],
-                "depth 1 (8)": [GPU_DEPTH + "pendulum-swingup-depth1"]}
-    return _by_depth(results, [Group("cartpole-swingup", cartpole, max_steps=4.1e6),
-                               Group("pendulum-swingup", pendulum, max_steps=2.1e6)])
-
-
-def _cpu_columns(base: str, task: str, depths: int, e_depth: int | None) -> dict[str, list[str]]:
-    cols = {f"depth {d}": [f"{base}{task}-depth{d}"] for d in range(depths)}
-    if e_depth is not None:
-        cols["E-variant"] = [f"{base}{task}-depth{e_depth}-E"]
-    return cols
+    """Learning by depth on the GPU: a group per task, a column per depth."""
+    return _by_depth(results, _groups(some(results, "learning-gpu-depth")))
 
 
 def learning_cpu_depth(results: pathlib.Path) -> str:
-    return _by_depth(results, [
-        Group("cartpole-swingup (E: depth 3)", _cpu_columns(CPU_C, "cartpole-swingup", 4, 3)),
-        Group("pendulum-swingup (E: depth 2)", _cpu_columns(CPU_C, "pendulum-swingup", 4, 2)),
-        Group("cheetah-run (E: depth 3)", _cpu_columns(CPU_CHEETAH, "cheetah-run", 4, 3)),
-        Group("walker-walk", _cpu_columns(CPU_WALKER, "walker-walk", 2, None))], memory=False)
-
-
-SMOKE_CPU = "cpu/smoke-new-tasks-2026-12-16/"
-SMOKE_RUNS = ("cartpole-swingup_sparse", "fish-upright", "swimmer-swimmer6", "humanoid-stand",
-              "manipulator-bring_ball")
+    """Learning by depth with the CPU preset (no device memory column)."""
+    return _by_depth(results, _groups(some(results, "learning-cpu-depth")), memory=False)
 
 
 def smoke_cpu(results: pathlib.Path) -> str:
     """Short CPU-preset runs of the new tasks: the training reward per step and the evaluation returns,
     first against last."""
-    return _smoke(results, SMOKE_CPU, SMOKE_RUNS)
-
-
-def _smoke(results: pathlib.Path, folder: str, names: Sequence[str]) -> str:
     srcs, rows = Sources(), []
 
     def span(evals: Sequence[Eval]) -> str:
@@ -604,8 +616,8 @@ def _smoke(results: pathlib.Path, folder: str, names: Sequence[str]) -> str:
         a, b = evals[0], evals[-1]
         return f"{a.mean:.1f} ({steps(a.env_steps)}) -> {b.mean:.1f} ({steps(b.env_steps)})"
 
-    for name in names:
-        run = Run(results, folder + name)
+    for e in some(results, "smoke-cpu"):
+        run = Run(results, e.rel)
         if not run.trains:
             raise ReportError(f"{run.dir}: no training rows")
         reward = [float(r["reward_mean"]) for r in run.trains]
@@ -613,44 +625,46 @@ def _smoke(results: pathlib.Path, folder: str, names: Sequence[str]) -> str:
         rows.append([run.task, srcs.ref(run.source, run.rel), steps(run.env_steps()), num(run.wall_s()),
                      sig3(run.decisions_per_s()),
                      f"{sum(reward[:tenth]) / tenth:.3f} -> {sum(reward[-tenth:]) / tenth:.3f}",
-                     span(run.evals), span(_mode_evals(run, "sample"))])
+                     span(run.evals), span(run.mode_evals("sample"))])
     head = ["task", "cmd", "env steps", "wall-clock (s)", "env steps/s",
             "training reward per step, first -> last tenth of the iterations",
             "`mean` return (env steps), first -> last evaluation", "`sample` return, first -> last"]
-    return block(srcs, markdown_table(head, rows))
+    return block_text(srcs, markdown_table(head, rows))
 
 
 def readme_runs(results: pathlib.Path) -> str:
-    srcs = Sources()
-    gpu = Run(results, GPU_15 + "readme-gpu")
-    best = max(gpu.evals, key=lambda e: e.mean)
-    rows = [[srcs.ref(gpu.source, gpu.rel), "gpu", steps(gpu.env_steps()), num(gpu.first_call_s()),
-             num(gpu.wall_s()), sig3(gpu.decisions_per_s()), f"{gpu.evals[-1].mean:.1f}",
-             f"{best.mean:.1f} ({steps(best.env_steps)})"]]
-    src, data = speed_run(results, SPEED_CPU, "readme_cpu")
-    ref = srcs.ref(src)
-    rows += [[ref, r["preset"], steps(r["env_steps_per_seed"]), "-", num(r["wall_time_s"]), "-",
-              f"{r['final_return']:.0f}", "-"] for r in data]
-    return block(srcs, markdown_table(["cmd", "preset", "env steps", "first call (s)",
-                                       "training wall-clock (s)", "env steps/s", "final return",
-                                       "best return (at)"], rows))
+    """The README's command: a learning run (its folder) and speed runs (rows of ``preset``,
+    ``env_steps_per_seed``, ``wall_time_s``, ``final_return``), in ``order``."""
+    srcs, rows = Sources(), []
+    for e in some(results, "readme-commands"):
+        if (results / e.rel).is_dir():
+            gpu = Run(results, e.rel)
+            best = max(gpu.evals, key=lambda x: x.mean)
+            preset = "cpu" if gpu.source.card == "cpu" else "gpu"
+            rows.append([srcs.ref(gpu.source, gpu.rel), preset, steps(gpu.env_steps()),
+                         num(gpu.first_call_s()), num(gpu.wall_s()), sig3(gpu.decisions_per_s()),
+                         f"{gpu.evals[-1].mean:.1f}", f"{best.mean:.1f} ({steps(best.env_steps)})"])
+            continue
+        src, data = speed_run(results, e.rel)
+        ref = srcs.ref(src)
+        rows += [[ref, r["preset"], steps(r["env_steps_per_seed"]), "-", num(r["wall_time_s"]), "-",
+                  f"{r['final_return']:.0f}", "-"] for r in data]
+    return block_text(srcs, markdown_table(["cmd", "preset", "env steps", "first call (s)",
+                                            "training wall-clock (s)", "env steps/s", "final return",
+                                            "best return (at)"], rows))
 
 
 def headline(results: pathlib.Path) -> str:
-    """Return at equal decisions by depth: each row at the last evaluation that every tree run reached
-    (depth 0 at its last evaluation before that)."""
-    rows_spec = [
-        ("cartpole-swingup", [[GPU_D0 + "cartpole-swingup-depth0-short", GPU_D0 + "cartpole-swingup-depth0"],
-                              [GPU_D0 + "cartpole-swingup-depth1"], [GPU_DEPTH + "cartpole-swingup-depth2"],
-                              [GPU_DEPTH + "cartpole-swingup-depth3"]]),
-        ("pendulum-swingup", [[GPU_D0 + "pendulum-swingup-depth0"], [GPU_DEPTH + "pendulum-swingup-depth1"]]),
-        *((t, [[f"{base}{t}-depth{d}"] for d in range(n)])
-          for base, t, n in ((CPU_C, "cartpole-swingup", 4), (CPU_C, "pendulum-swingup", 4),
-                             (CPU_CHEETAH, "cheetah-run", 4), (CPU_WALKER, "walker-walk", 2))),
-    ]
+    """Return at equal decisions by depth: ``row`` (a number: the rows' order), ``column`` (the
+    depth, 0-3; several runs may fill one). Each row at the last evaluation that every tree run
+    reached (depth 0 at its last evaluation before that)."""
+    spec: dict[int, dict[int, list[str]]] = {}
+    for e in some(results, "headline"):
+        spec.setdefault(int(e["row"]), {}).setdefault(int(e["column"]), []).append(e.rel)
     rows = []
-    for task, cols in rows_spec:
-        runs = [[Run(results, rel) for rel in col] for col in cols]
+    for _, by_depth in sorted(spec.items()):
+        runs = [[Run(results, rel) for rel in by_depth[d]] for d in sorted(by_depth)]
+        task = runs[0][0].task
         budget = min(max(e.env_steps for r in col for e in r.evals) for col in runs[1:])
         cells = []
         for col in runs:
@@ -666,68 +680,34 @@ def headline(results: pathlib.Path) -> str:
                                      "depth 2", "depth 3"], rows)) + "\n"
 
 
-GPU_EST = "gpu/estimators-h200-2026-12-16/"
-EST_ROWS = {  # task -> [(label, run folder)]
-    "cartpole-swingup": [("depth 0 (PPO)", "cartpole-snis/cartpole-swingup-depth0"),
-                         ("depth 1, K=8, snis", "cartpole-snis/cartpole-swingup-depth1"),
-                         ("depth 1, K=8, exact", "cartpole-exact/cartpole-swingup-depth1-exact"),
-                         ("depth 1, K=8, beta fixed at 0.001 (random choice)",
-                          "cartpole-beta0/cartpole-swingup-depth1-beta0"),
-                         ("depth 2, 8x2, snis", "cartpole-snis/cartpole-swingup-depth2"),
-                         ("depth 2, 8x2, exact", "cartpole-exact/cartpole-swingup-depth2-exact"),
-                         ("depth 2, 8x2, snis, leaf learned + behaviour uniform (the paper's)",
-                          "cartpole-paper/cartpole-swingup-depth2-paper")],
-    "pendulum-swingup": [("depth 0 (PPO)", "pendulum-snis/pendulum-swingup-depth0"),
-                         ("depth 1, K=8, snis", "pendulum-snis/pendulum-swingup-depth1"),
-                         ("depth 1, K=8, exact", "pendulum-exact/pendulum-swingup-depth1-exact"),
-                         ("depth 2, 8x2, snis", "pendulum-snis/pendulum-swingup-depth2"),
-                         ("depth 2, 8x2, exact", "pendulum-exact/pendulum-swingup-depth2-exact")],
-}
-
-
-GPU_EST_GPU = "gpu/estimators-gpu-h200-2026-12-16/"
-EST_GPU_ROWS = {task: [(f"depth 1, K=8, {est}",
-                        f"{task}-{est}/{task}-depth1" + ("-exact" if est == "exact" else ""))
-                       for est in ("snis", "exact")]
-                for task in ("cartpole-swingup", "pendulum-swingup", "cheetah-run")}
-
-
-def _mode_evals(run: Run, mode: str) -> list[Eval]:
-    rows = [json.loads(line) for line in (run.dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
-    out = []
-    for r in rows:
-        if r["kind"] == "eval" and r["mode"] == mode:
-            seeds = r["per_seed_mean"]
-            m = sum(seeds) / len(seeds)
-            s = math.sqrt(sum((x - m) ** 2 for x in seeds) / len(seeds))
-            out.append(Eval(int(r["env_steps"]), float(r["time"]), m, s, seeds))
-    return out
-
-
 def estimators_gpu(results: pathlib.Path) -> str:
     """The tree's estimators and ablations at the CPU preset, 5 seeds: return by evaluation mode."""
-    return _estimator_tables(results, GPU_EST, EST_ROWS, "16")
+    return _estimator_tables(results, "estimators-gpu", "16")
 
 
 def estimators_gpu_config(results: pathlib.Path) -> str:
     """The estimators at depth 1 with the GPU configs, 5 seeds."""
-    return _estimator_tables(results, GPU_EST_GPU, EST_GPU_ROWS, "128")
+    return _estimator_tables(results, "estimators-gpu-config", "128")
 
 
-def _estimator_tables(results: pathlib.Path, base: str, groups: dict, episodes: str) -> str:
-    srcs, tables = Sources(), []
-    for task, rows in groups.items():
+def _estimator_tables(results: pathlib.Path, name: str, episodes: str) -> str:
+    """A table per ``group`` (the task), a row per run (``label``), in ``order``."""
+    srcs, groups = Sources(), {}
+    for e in some(results, name):
+        groups.setdefault(e["group"], []).append(e)
+    tables = []
+    for task, found in groups.items():
         body = []
-        for label, rel in rows:
-            run = Run(results, base + rel)
+        for e in found:
+            run = Run(results, e.rel)
             ref = srcs.ref(run.source, run.rel)
-            det, sto, alone = (_mode_evals(run, m) for m in ("mean", "sample", "proposal"))
+            det, sto, alone = (run.mode_evals(m) for m in ("mean", "sample", "proposal"))
             if not det:
                 raise ReportError(f"{run.dir}: no evaluation")
-            half = min(det, key=lambda e: abs(e.env_steps - det[-1].env_steps / 2))
+            half = min(det, key=lambda x: abs(x.env_steps - det[-1].env_steps / 2))
             ent = [float(r["candidate_entropy"]) for r in run.trains
                    if r.get("candidate_entropy") is not None]
-            body.append([label, ref, cell(half, run.seeds, time=False, at=True),
+            body.append([e["label"], ref, cell(half, run.seeds, time=False, at=True),
                          cell(det[-1], run.seeds, time=False, at=True),
                          cell(sto[-1] if sto else None, run.seeds, time=False),
                          cell(alone[-1] if alone else None, run.seeds, time=False),
@@ -740,13 +720,14 @@ def _estimator_tables(results: pathlib.Path, base: str, groups: dict, episodes: 
                                         "candidate entropy (last iteration)", "task steps / decision",
                                         "env steps per seed"],
                                        body)])
-    return block(srcs, *tables)
+    return block_text(srcs, *tables)
 
 
-# The distillation plan's results (`python benchmarks/gpu_plan.py distill --runs RUNS`): RUNS, unpacked
-# under benchmarks/results/, with an optional meta.json ({"card", "host", "jax", "date", "note"}); each
-# folder present renders its own tables.
-DISTILL = ("gpu/distill/", "cpu/distill-2026-12-16/")
+# The distillation plan's results (`python benchmarks/gpu_plan.py distill --runs RUNS`): each folder
+# whose manifest renders the whole folder in ``distill`` (``"render": [{"block": "distill"}]``), and
+# RUNS unpacked as DISTILL[0] with or without a manifest. A folder holds ``JOB/learning.json`` per
+# job; a run's command is its manifest entry's (``JOB/RUN``), else the one plan.json records.
+DISTILL = ("gpu/distill/",)
 
 
 def _plan_runs(task: str, best: int) -> list[tuple[str, str, str]]:
@@ -781,22 +762,23 @@ def _half(c: dict | None) -> dict | None:
 def distill(results: pathlib.Path) -> str:
     """Tree return and tree-free (proposal) return, with and without distillation, against depth 0
     at equal env steps: the distillation plan of `benchmarks/gpu_plan.py`."""
-    present = [d for d in DISTILL if (results / d).is_dir()]
+    present = [(d, read_json(results / d / MANIFEST) if (results / d / MANIFEST).is_file() else {})
+               for d in DISTILL if (results / d).is_dir()]
+    present += [f for f in folders(results, "distill") if f[0] not in DISTILL]
     if not present:
         return (f"No results yet: `python benchmarks/gpu_plan.py distill --runs RUNS` trains them; "
                 f"RUNS unpacked as `benchmarks/results/{DISTILL[0]}` renders here.\n")
     srcs, tables = Sources(), []
-    for folder in present:
-        tables += _distill_tables(results, folder, srcs)
-    return block(srcs, *tables)
+    for folder, man in present:
+        tables += _distill_tables(results, folder, man, srcs)
+    return block_text(srcs, *tables)
 
 
-def _distill_tables(results: pathlib.Path, folder: str, srcs: Sources) -> list[list[str]]:
+def _distill_tables(results: pathlib.Path, folder: str, man: dict, srcs: Sources) -> list[list[str]]:
     """The distillation tables of one results folder, a table per task."""
     import gpu_plan
 
     base = results / folder
-    meta = read_json(base / "meta.json") if (base / "meta.json").is_file() else {}
     # each job's learning.py arguments as run (plan.json), else as the plan defines them
     ran = read_json(base / "plan.json").get("jobs", {}) if (base / "plan.json").is_file() else {}
     plan = {**dict(gpu_plan.PLANS["distill"]), **ran}
@@ -813,11 +795,12 @@ def _distill_tables(results: pathlib.Path, folder: str, srcs: Sources) -> list[l
             r = found[0]
             s = r["summary"]
             devices = [x["summary"].get("device") for x in data[job]]
-            card = meta.get("card") or next((d for d in devices if d not in (None, "?")), "?")
-            src = Source(pin_distill(f"python benchmarks/learning.py {' '.join(plan[job])} --out RUNS/{job}",
-                                     r.get("distill_coef", 0.0)), card,
-                         meta.get("jax", "not recorded"), meta.get("date", "not recorded"),
-                         meta.get("host", "host not recorded"), meta.get("note", ""))
+            entry = man.get("runs", {}).get(f"{job}/{run}", {})
+            command = (entry.get("command")
+                       or f"python benchmarks/learning.py {' '.join(plan[job])} --out RUNS/{job}")
+            src = source({"card": next((d for d in devices if d not in (None, "?")), "?"),
+                          "jax": "not recorded", "date": "not recorded", "host": "host not recorded", **man},
+                         {**entry, "command": command}, base / MANIFEST)
             tree = r["depth"] > 0  # depth 0 has no tree: its policy is its proposal, `mean` tree-free
             alone = r.get("curve_proposal") if tree else r["curve"]
             loss = r.get("distill_loss")

@@ -105,7 +105,7 @@ def test_report_block_renders_the_plans_learning_json(tmp_path):
         _result(f"cartpole-swingup-depth3-distill{c:g}", 3, ([11, 12, 13, 14.0], [0, 0, 0, 0.0]),
                 sample=([1, 1, 1, 1.0], [0, 0, 0, 0.0]), proposal=([7, 8, 9, 9.5], [0, 0.1, 0, 0.5]),
                 distill_loss=0.5)]))
-    (base / "meta.json").write_text(json.dumps({"card": "Test GPU", "jax": "9.9", "date": "2026-12-31"}))
+    (base / "manifest.json").write_text(json.dumps({"card": "Test GPU", "jax": "9.9", "date": "2026-12-31"}))
     # the arguments a job ran with (plan.json) name its command, else the plan's own
     gpu_plan.write_record(base, "distill", {}, {"cartpole-base": ["cartpole-swingup", "--steps", "7"]}, 1.0)
     lines = report.distill(tmp_path).splitlines()
@@ -148,21 +148,8 @@ def test_learning_table_shows_the_sample_and_tree_free_returns(capsys):
 
 
 def test_commands_of_undistilled_tree_runs_pin_distillation_off():
-    """A results block's command reproduces its runs with today's defaults: tree runs trained at
-    distill_coef 0 (the default then) render with ``tree.distill_coef=0``; others as recorded."""
-    pin = report.pin_distill
-    cmd = "python benchmarks/learning.py cartpole-swingup --depths 0,1,3 --set eval.every=10 --out R"
-    assert pin(cmd, 0.0) == ("python benchmarks/learning.py cartpole-swingup --depths 0,1,3 --set "
-                             "tree.distill_coef=0 eval.every=10 --out R")
-    assert pin(cmd, 0.1) == cmd  # trained with distillation: today's default or its own flag
-    assert pin("python benchmarks/learning.py t --depths 1 --out R", 0.0) == (
-        "python benchmarks/learning.py t --depths 1 --set tree.distill_coef=0 --out R")
-    assert pin("python benchmarks/learning.py t --depths 2", 0.0) == (
-        "python benchmarks/learning.py t --depths 2 --set tree.distill_coef=0")
-    for same in ("python benchmarks/learning.py t --depths 0 --out R",  # no tree
-                 "python benchmarks/learning.py t --depths 1 --set tree.distill_coef=0 --out R",
-                 "python benchmarks/train_speed.py --depths 1"):
-        assert pin(same, 0.0) == same
+    """A results block's command reproduces its runs with today's defaults: the manifests record
+    tree runs trained at distill_coef 0 (the default then) with ``tree.distill_coef=0``."""
     # the committed undistilled tree runs' commands, as rendered, pin it; the distilled ones do not
     docs = (ROOT / "docs" / "benchmarks.md").read_text()
     assert ("--depths 0,1,3 --branching 8,2,2 --set tree.distill_coef=0 eval.every=10 --out "

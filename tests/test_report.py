@@ -51,7 +51,7 @@ def test_learning_tables_render_a_synthetic_folder(tmp_path):
          summary={"env_steps_per_seed": 2000, "steps_per_s": 1234.5, "first_call_s": 3.3,
                   "wall_time_s": 12.6, "peak_device_bytes": 5 * 2**20,
                   "compile_s": {"iteration": 2.4, "evaluate": 1.6}})
-    (session / "meta.json").write_text(json.dumps({
+    (session / "manifest.json").write_text(json.dumps({
         "card": "cpu", "host": "test host", "jax": "0.0",
         "runs": {"a": {"date": "2026-01-01", "command": "python a"},
                  "b": {"date": "2026-01-02T03:04:05+00:00", "command": "python b", "note": "Noted."}}}))
@@ -76,14 +76,19 @@ def test_speed_table_renders_a_synthetic_run_and_skips_superseded_rows(tmp_path)
            "ratio": 0.81, "task_compile_s": 1.24, "mjx_compile_s": 3.46}
     gpu = tmp_path / "gpu"
     gpu.mkdir()
-    (gpu / "env_throughput-h100-2026-12-14b.json").write_text(json.dumps({**head, "rows": [row]}))
+    (gpu / "e.json").write_text(json.dumps({**head, "rows": [row]}))
     old = {**row, "task": "old", "superseded": "the model changed"}
-    (gpu / "env_throughput-h100-2026-12-14.json").write_text(
-        json.dumps({**head, "command": "python f", "rows": [old]}))
+    (gpu / "f.json").write_text(json.dumps({**head, "command": "python f", "rows": [old]}))
+    # the folder's manifest places both files in the block, in their order; another block's file is left out
+    (gpu / "manifest.json").write_text(json.dumps({"runs": {
+        "f.json": {"render": [{"block": "env-gpu", "order": 2}]},
+        "e.json": {"render": [{"block": "env-gpu", "order": 1}]},
+        "g.json": {"render": [{"block": "tree-gpu"}]}}}))
     lines = report.env_gpu(tmp_path).splitlines()
     assert lines[0] == "1. `python e`: NVIDIA X, JAX 9.9, 2026-02-03 04:05 UTC."
     assert "| 1 | t | 64 | 2 | 1,234,568 | 1,000,000 | 0.810 | 1.2 | 3.5 |" in lines
     assert not any("old" in line for line in lines)
+    assert lines[1] == "2. `python f`: NVIDIA X, JAX 9.9, 2026-02-03 04:05 UTC."
 
 
 def _copy(tmp_path: pathlib.Path) -> tuple[pathlib.Path, list[pathlib.Path]]:
