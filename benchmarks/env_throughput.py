@@ -86,9 +86,9 @@ def bench_row(name: str, batch: int, steps: int, repeats: int) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from tasks import small_linalg
+    from stmax_mjx import runtime
 
-    small_linalg.install_from_env()  # before anything is lowered (see tasks/small_linalg.py)
+    runtime.setup()  # before anything is lowered (see stmax_mjx/runtime.py)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tasks", default="all", help="comma-separated task names (default: all)")
     p.add_argument("--batch-sizes", default=None,

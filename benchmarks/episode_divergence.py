@@ -34,8 +34,6 @@ Table on stdout, JSON (with every start's divergence) rewritten after each row. 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import os
 import pathlib
 import re
@@ -248,26 +246,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--force", action="store_true",
                    help="overwrite --out where it exists (without it an existing file is refused)")
     args = p.parse_args(argv)
-    os.environ.setdefault("MUJOCO_GL", "egl")  # dm-control imports a GL backend; no display here
     if args.test_xla_flags:
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
     for flag, value in (("--every", args.every), ("--window", args.window),
                         ("--episode-steps", args.episode_steps)):
         if value < 1:
             raise SystemExit(f"{flag} must be at least 1")
-    with contextlib.redirect_stdout(io.StringIO()):  # mujoco.mjx prints when the optional warp is absent
-        from mujoco.mjx._src import collision_driver
-    mjx_functions = dict(collision_driver._COLLISION_FUNC)  # before tasks installs its own
+    from stmax_mjx import runtime
 
+    runtime.setup()  # MUJOCO_GL for dm-control, before mujoco is imported (see stmax_mjx/runtime.py)
     from _common import claim_out, finish, header, parse_ints, parse_names, write_json
 
     import tasks
-    from tasks import small_linalg
+    from tasks import mjx_contacts
 
-    small_linalg.install_from_env()
-    from tasks.mjx_contacts import _PLANE_CAPSULE, _SPHERE_CAPSULE
-
-    mjx_functions = {k: mjx_functions[k] for k in (_PLANE_CAPSULE, _SPHERE_CAPSULE)}
+    mjx_functions = mjx_contacts.replaced()  # MJX's own, which the setup replaced
     names = parse_names(args.tasks, tasks.names())
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     for v in variants:

@@ -101,13 +101,13 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.test_xla_flags:
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
-    os.environ.setdefault("MUJOCO_GL", "egl")
+    from stmax_mjx import runtime
 
+    runtime.setup()  # MUJOCO_GL (before mujoco is imported) and the rest (see stmax_mjx/runtime.py)
     import jax
     from _common import claim_out, finish, header, parse_names, write_json
 
     import tasks
-    from tasks import small_linalg
 
     if args.compile_cache is not None:
         from stmax_mjx.train import enable_compile_cache
@@ -115,7 +115,6 @@ def main(argv: list[str] | None = None) -> int:
         enable_compile_cache(args.compile_cache)
         # as tests/conftest.py: entries that took at least 0.5 s to compile
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    small_linalg.install_from_env()
     names = parse_names(args.tasks, tasks.names())
     gl = None if args.no_render else _gl_error()
     render = not args.no_render and gl is None

@@ -235,9 +235,9 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from tasks import small_linalg
+    from stmax_mjx import runtime
 
-    small_linalg.install_from_env()  # before anything is lowered (see tasks/small_linalg.py)
+    runtime.setup()  # before anything is lowered (see stmax_mjx/runtime.py)
     p = parser()
     args = p.parse_args(argv)
     if args.precompile and not args.compile_cache:

@@ -113,9 +113,9 @@ def bench_row(args: argparse.Namespace, depth: int, devices: int) -> dict[str, A
 
 def child(args: argparse.Namespace) -> int:
     """One device count: every depth's row, as JSON on the last line of stdout."""
-    from tasks import small_linalg
+    from stmax_mjx import runtime
 
-    small_linalg.install_from_env()  # before anything is lowered (see tasks/small_linalg.py)
+    runtime.setup()  # before anything is lowered (see stmax_mjx/runtime.py)
     rows = []
     for depth in parse_ints(args.depths):
         try:

@@ -239,9 +239,9 @@ def _show(row: dict[str, Any]) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from tasks import small_linalg
+    from stmax_mjx import runtime
 
-    small_linalg.install_from_env()  # before anything is lowered (see tasks/small_linalg.py)
+    runtime.setup()  # before anything is lowered (see stmax_mjx/runtime.py)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tasks", default="cartpole-swingup", help="comma-separated task names, or all")
     p.add_argument("--seeds", default="1,5", help="comma-separated numbers of vmapped seeds")

@@ -4,28 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-
-
-def _default_headless_gl() -> None:
-    """Headless offscreen rendering (`stmax record`): MuJoCo reads MUJOCO_GL once, when it is first
-    imported, so it is chosen here, before anything imports mujoco (see docs/evaluation.md): egl
-    where libEGL loads. Where it does not (e.g. a GPU server without the EGL packages), MUJOCO_GL=egl
-    would make `import mujoco` itself fail, so it stays unset: training and evaluation need no
-    OpenGL, and `stmax record` then says which backend is missing."""
-    if "MUJOCO_GL" in os.environ:
-        return
-    import ctypes
-
-    try:
-        ctypes.CDLL("libEGL.so.1")
-    except OSError:
-        return
-    os.environ["MUJOCO_GL"] = "egl"
-
-
-_default_headless_gl()
 
 
 def _cmd_tasks(args: argparse.Namespace) -> int:
@@ -50,14 +29,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
     import pathlib
     import time
 
-    from stmax_mjx import config, sharding, train
+    from stmax_mjx import config, runs, sharding, train, variance
 
     if args.resume:
         if args.task or args.config or args.set or args.seeds or args.out:
             raise UsageError("--resume DIR continues a run with its own config: give no TASK, "
                              "--config, --set, --seeds or --out")
         out = pathlib.Path(args.resume)
-        cfg = train.load_run_config(out)
+        cfg = runs.load_run_config(out)
         if args.devices is not None:
             cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, devices=args.devices))
     else:
@@ -68,18 +47,19 @@ def _cmd_train(args: argparse.Namespace) -> int:
             overrides.append(f"train.num_seeds={args.seeds}")
         if args.devices is not None:
             overrides.append(f"train.devices={args.devices}")
-        preset = train.default_preset() if args.preset == "auto" else args.preset
+        preset = runs.default_preset() if args.preset == "auto" else args.preset
         cfg = config.load(args.task, args.config, overrides, preset)
         stamp = time.strftime("%Y%m%d-%H%M%S")
         out = pathlib.Path(args.out) if args.out else pathlib.Path("runs") / f"{cfg.task}-{stamp}"
     n = sharding.resolve(cfg)
-    where = train.default_preset() + (f" x {n} devices" if n > 1 else "")
+    where = runs.default_preset() + (f" x {n} devices" if n > 1 else "")
     print(f"stmax train {cfg.task}: {cfg.train.num_seeds} seed(s) x {cfg.env.num_envs} envs, "
           f"{cfg.num_iterations} iterations of {cfg.batch_size} env steps, tree depth "
           f"{cfg.tree.depth}, on {where} -> {out}", file=sys.stderr)
     summary = train.train(cfg, out, force=args.force, progress=not args.no_progress,
                           resume=bool(args.resume),
-                          devices=cfg.train.devices if args.resume else None)
+                          devices=cfg.train.devices if args.resume else None,
+                          hooks=variance.hooks(cfg))  # train.variance_every
     final = summary.get("final_eval", {}).get("mean")
     line = f"done: {summary['env_steps_per_seed']} env steps per seed in {summary['wall_time_s']:.0f} s"
     if final:
@@ -308,15 +288,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from stmax_mjx.checkpoint import CheckpointError
-    from stmax_mjx.config import ConfigError
-    from stmax_mjx.exported import ExportError
-    from stmax_mjx.train import RunError
-    from tasks import UnknownTaskError, small_linalg
+    from stmax_mjx import runtime
 
     parser = build_parser()
     args = parser.parse_args(argv)
-    small_linalg.install_from_env()  # before any task step is lowered (see tasks/small_linalg.py)
+    # before anything imports mujoco (MUJOCO_GL) or lowers a task step (see stmax_mjx/runtime.py)
+    runtime.setup()
+    from stmax_mjx.checkpoint import CheckpointError
+    from stmax_mjx.config import ConfigError
+    from stmax_mjx.exported import ExportError
+    from stmax_mjx.runs import RunError
+    from tasks import UnknownTaskError
+
     try:
         return args.func(args)
     except (UsageError, ConfigError, RunError, CheckpointError, UnknownTaskError, ExportError) as e:

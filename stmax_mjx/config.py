@@ -148,6 +148,10 @@ class TreeConfig:
     """Noise of the gaussian behaviour, as a fraction of the action box half-width."""
     mean_candidate: bool = False
     """Root candidate 1 is the proposal mean instead of a sample."""
+    edge_steps: int = 1
+    """Control steps each tree edge holds its action for: the tree looks depth x edge_steps control
+    steps ahead at depth x edges' cost in task steps; a decision still executes one control step of
+    the chosen candidate and the tree is rebuilt at the next (receding horizon)."""
     beta_init: float = 1.0
     """Initial inverse temperature beta (learned as log beta)."""
     learn_beta: bool = True
@@ -398,6 +402,7 @@ def validate(cfg: Config) -> None:
         "ppo.learning_rate": cfg.ppo.learning_rate,
         "ppo.reward_scaling": cfg.ppo.reward_scaling,
         "network.min_std": cfg.network.min_std,
+        "tree.edge_steps": cfg.tree.edge_steps,
     }
     for key, value in positive.items():
         if not value > 0:
@@ -447,7 +452,7 @@ def validate(cfg: Config) -> None:
             raise ConfigError(f"tree.branching: {len(t.branching)} widths for depth {t.depth}")
         try:
             TreeShape(t.shape_branching() if t.branching else (), t.behaviour, t.max_width,
-                      t.gaussian_sigma, t.mean_candidate)
+                      t.gaussian_sigma, t.mean_candidate, t.edge_steps)
         except TreeShapeError as e:
             raise ConfigError(f"tree.{e.key}: {e.message}") from None
         if t.branching[0] < 2:
@@ -471,7 +476,8 @@ def validate(cfg: Config) -> None:
 def tree_memory_bytes(cfg: Config) -> int:
     """Bytes the tree adds to one iteration, all seeds: the stored context, E x T x (leaves x
     (obs + 3) + candidates x (2 A + 2)) float32 values, plus the physics data of the widest level
-    while a tree is expanded (E x max width x one MJX data)."""
+    while a tree is expanded (E x max width x one MJX data; with tree.edge_steps > 1 also the K
+    root children after their first control step, kept while the edge is held)."""
     import jax
 
     import tasks
@@ -485,7 +491,8 @@ def tree_memory_bytes(cfg: Config) -> int:
     data = jax.eval_shape(task.reset, jax.random.key(0)).data
     data_bytes = sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(data))
     stored = 4 * per_decision * cfg.batch_size
-    expanding = widest * data_bytes * cfg.env.num_envs
+    held = shape.num_candidates if cfg.tree.edge_steps > 1 else 0
+    expanding = (widest + held) * data_bytes * cfg.env.num_envs
     return (stored + expanding) * cfg.train.num_seeds
 
 
@@ -497,7 +504,8 @@ def check_tree_memory(cfg: Config) -> None:
         raise ConfigError(
             f"tree.memory_budget_gb: the tree needs {need / 2**30:.1f} GiB (stored context "
             f"E={cfg.env.num_envs} x T={cfg.ppo.num_steps} x {leaves} leaves x obs, plus the physics "
-            f"data of the widest level, {cfg.train.num_seeds} seed(s)) > budget "
+            f"data of the widest level, {cfg.train.num_seeds} seed(s), edge steps "
+            f"{cfg.tree.edge_steps}) > budget "
             f"{cfg.tree.memory_budget_gb} GiB; lower "
             "env.num_envs, ppo.num_steps, tree.branching or tree.max_width, or raise the budget")
 

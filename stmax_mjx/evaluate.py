@@ -17,7 +17,7 @@ extras, which the recorder stores and evaluation averages:
     candidate_weights (K,)     their probabilities softmax(l) (sum to 1)
     chosen_candidate ()        the index k* the mode picked (``mean``: the most probable)
     entropy ()                 entropy of the candidate distribution
-    tree_edges ()              agent steps of one decision: `TreeShape.edges` + the executed step
+    task_steps ()              task steps of one decision: `TreeShape.task_steps` + the executed step
     physics_steps ()           the same in physics steps (x ``task.n_substeps``)
 """
 
@@ -35,11 +35,10 @@ import numpy as np
 
 import tasks
 from stmax_mjx import checkpoint as ckpt
-from stmax_mjx import policies, train
+from stmax_mjx import policies, runtime, train
 from stmax_mjx.config import Config
 from stmax_mjx.ppo import episode_returns
-from stmax_mjx.train import RunError, load_run_config
-from tasks import small_linalg
+from stmax_mjx.runs import RunError, load_run_config
 
 MODES = policies.MODES
 BACKENDS = ("mjx", "dm_control")
@@ -161,7 +160,7 @@ def load_policy(run_dir: pathlib.Path | str, checkpoint: int | None = None,
                 seed_index: int = 0, tree_free: bool = False) -> Policy:
     """The policy of ``seed_index`` in the checkpoint of iteration ``checkpoint`` (default: the
     newest); ``tree_free``: its proposal alone (`Policy.tree_free`)."""
-    small_linalg.install_from_env()  # before anything is lowered (see tasks/small_linalg.py)
+    runtime.setup()  # before anything is lowered (see stmax_mjx/runtime.py)
     run_dir = pathlib.Path(run_dir)
     if not run_dir.exists():
         raise EvalError(f"run directory {run_dir} does not exist")

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from stmax_mjx.evaluate import EvalError
-from stmax_mjx.train import load_run_config, read_metrics
+from stmax_mjx.runs import load_run_config, read_metrics
 
 X_AXES = ("steps", "time")
 PLOT_MODES = ("mean", "sample")

@@ -188,7 +188,7 @@ class TreePolicy(BasePolicy):
         super().__init__(cfg, task)
         t = cfg.tree
         self.shape = TreeShape(t.shape_branching(), t.behaviour, t.max_width, t.gaussian_sigma,
-                               t.mean_candidate)
+                               t.mean_candidate, t.edge_steps)
         self.leaf_net = (networks.Critic(t.leaf_hidden, cfg.network.activation)
                          if t.leaf == "learned" else None)
         # One level's step over its nodes: under the vmap over envs (and seeds), one physics call
@@ -239,11 +239,11 @@ class TreePolicy(BasePolicy):
 
     def logits(self, params: dict[str, Any], tree: Tree) -> jax.Array:
         """SoftTreeMax logits (..., K) of trees whose ``leaf_obs`` are normalised."""
-        d = self.shape.depth
+        h = self.shape.horizon  # control steps to the leaves: depth x edge steps
         w = self.leaf_score(params, tree.leaf_obs)
-        g = softtreemax.leaf_returns(tree.partial_return, tree.alive, w, self.cfg.ppo.gamma, d)
+        g = softtreemax.leaf_returns(tree.partial_return, tree.alive, w, self.cfg.ppo.gamma, h)
         return softtreemax.logits(g, tree.leaf_candidate, tree.valid, self.shape.num_candidates,
-                                  self.beta(params), self.cfg.ppo.gamma, d, self.cfg.tree.variant)
+                                  self.beta(params), self.cfg.ppo.gamma, h, self.cfg.tree.variant)
 
     def _tree_and_logits(self, params, stats, state, key, children=False):
         if state is None:
@@ -266,7 +266,7 @@ class TreePolicy(BasePolicy):
         steps = self.task_steps_per_decision
         extras = {"candidate_actions": tree.candidates, "candidate_weights": jax.nn.softmax(logits),
                   "chosen_candidate": choice, "entropy": softtreemax.entropy(logits),
-                  "tree_edges": jnp.full(batch, steps, jnp.float32),
+                  "task_steps": jnp.full(batch, steps, jnp.float32),
                   "physics_steps": jnp.full(batch, steps * self.task.n_substeps, jnp.float32)}
         logp, _ = self.estimator(logits, tree.log_prob, tree.log_prob, choice)
         return Act(action=action, record={"tree": tree, "choice": choice, "logits": logits},
@@ -304,19 +304,21 @@ class TreePolicy(BasePolicy):
 
     @property
     def task_steps_per_decision(self) -> int:
-        return self.shape.edges + 1
+        return self.shape.task_steps + 1
 
     @property
     def training_task_steps_per_decision(self) -> int:
-        return self.shape.edges + (0 if self.execute_from_tree else 1)
+        return self.shape.task_steps + (0 if self.execute_from_tree else 1)
 
     def describe(self) -> dict[str, Any]:
         t = self.cfg.tree
         return {**super().describe(),
                 "tree": {"branching": list(self.shape.branching), "variant": t.variant,
                          "behaviour": t.behaviour, "leaf": t.leaf, "max_width": t.max_width,
-                         "estimator": t.estimator,
+                         "estimator": t.estimator, "edge_steps": self.shape.edge_steps,
+                         "horizon_steps": self.shape.horizon,
                          "edges": self.shape.edges, "leaves": self.shape.num_leaves,
+                         "task_steps_per_decision": self.task_steps_per_decision,
                          "physics_steps_per_decision": self.task_steps_per_decision
                          * self.task.n_substeps}}
 

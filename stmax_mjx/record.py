@@ -15,9 +15,10 @@ Everything is written to a temporary folder next to ``--out`` and moved into pla
 a failure leaves nothing behind.
 
 Headless rendering: MuJoCo picks its OpenGL backend from ``MUJOCO_GL`` when ``mujoco`` is first
-imported. ``stmax`` sets ``MUJOCO_GL=egl`` (unless already set) before importing anything;
-`ensure_gl_backend` also switches a process that imported mujoco without it (e.g. a test session)
-to the headless backend named by ``MUJOCO_GL`` (default ``egl``).
+imported. `stmax_mjx.runtime.setup` (which ``stmax`` calls first) sets ``MUJOCO_GL=egl`` where it is
+unset and libEGL loads; `ensure_gl_backend` also switches a process that imported mujoco without it
+(e.g. a test session) to the headless backend named by ``MUJOCO_GL`` (default ``egl``), without
+changing the environment.
 """
 
 from __future__ import annotations
@@ -40,8 +41,8 @@ import jax
 import numpy as np
 
 from stmax_mjx.evaluate import EvalError, Policy, check_episodes, episode_keys, rollout_fn
+from stmax_mjx.runtime import DEFAULT_GL
 
-DEFAULT_GL = "egl"
 MAX_FPS = 60
 # Optional per-step arrays of SoftTreeMax policies (from the policy's extras), stored when present.
 CANDIDATE_KEYS = ("candidate_actions", "candidate_weights", "chosen_candidate")
@@ -55,7 +56,7 @@ def ensure_gl_backend() -> str:
     chose a display-based backend (GLFW), which fails without a display. Then the headless context
     class is loaded now and installed where `mujoco.Renderer` looks it up.
     """
-    backend = os.environ.setdefault("MUJOCO_GL", DEFAULT_GL).lower()
+    backend = (os.environ.get("MUJOCO_GL") or DEFAULT_GL).lower()
     from mujoco.rendering.classic import gl_context
 
     module = _HEADLESS.get(backend)
@@ -104,12 +105,12 @@ class Frames:
         g.offwidth, g.offheight = max(g.offwidth, width), max(g.offheight, height)
         self.camera = _camera_id(self.model, camera)
         self.data = mujoco.MjData(self.model)
-        ensure_gl_backend()
+        self.gl_backend = ensure_gl_backend()
         try:
             self.renderer = mujoco.Renderer(self.model, height, width)
         except Exception as e:
             raise EvalError(f"cannot create an offscreen renderer (MUJOCO_GL="
-                            f"{os.environ.get('MUJOCO_GL')}): {type(e).__name__}: {e}") from None
+                            f"{self.gl_backend}): {type(e).__name__}: {e}") from None
 
     def set_episode(self, aux: dict[str, np.ndarray]) -> None:
         self.task.prepare_render_model(self.model, aux)
@@ -275,7 +276,7 @@ def record(policy: Policy, out: pathlib.Path | str, *, episodes: int = 1, mode: 
             "episodes": episodes, "returns": [float(r) for r in traj["returns"]],
             "return_mean": float(traj["returns"].mean()), "lengths": [int(x) for x in lengths],
             "settings": {"camera": frames.camera, "width": width, "height": height, "fps": fps,
-                         "max_steps": steps, "seed": seed, "gl_backend": os.environ.get("MUJOCO_GL")},
+                         "max_steps": steps, "seed": seed, "gl_backend": frames.gl_backend},
             "control_timestep": policy.control_timestep, "episode_length": task.episode_length,
             "videos": files, "trajectory_keys": sorted(traj),
             **({"policy_stats": policy_stats} if policy_stats else {}),

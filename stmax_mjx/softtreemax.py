@@ -30,17 +30,19 @@ EVAL_MODES = ("sample", "mean", "argmax")
 
 
 def leaf_returns(partial_return: jax.Array, alive: jax.Array, leaf_score: jax.Array, gamma: float,
-                 depth: int) -> jax.Array:
-    """``G = R + gamma^d W`` where the path is alive, ``R`` where its episode ended; shapes (..., L)."""
-    return partial_return + jnp.where(alive, gamma**depth * leaf_score, 0.0)
+                 horizon: int) -> jax.Array:
+    """``G = R + gamma^H W`` where the path is alive, ``R`` where it terminated; shapes (..., L).
+    ``horizon`` H: control steps from the root to the leaves (depth x edge steps)."""
+    return partial_return + jnp.where(alive, gamma**horizon * leaf_score, 0.0)
 
 
 def logits(G: jax.Array, leaf_candidate: jax.Array, valid: jax.Array, num_candidates: int,
-           beta: jax.Array, gamma: float, depth: int, variant: str) -> jax.Array:
-    """Root logits (..., K) from leaf returns ``G`` (..., L) (see the module docstring)."""
+           beta: jax.Array, gamma: float, horizon: int, variant: str) -> jax.Array:
+    """Root logits (..., K) from leaf returns ``G`` (..., L) (see the module docstring); ``horizon``
+    H as in `leaf_returns`."""
     if variant not in VARIANTS:
         raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
-    scale = beta * gamma ** (-depth)
+    scale = beta * gamma ** (-horizon)
     member = (leaf_candidate[..., :, None] == jnp.arange(num_candidates)) & valid[..., :, None]
     count = member.sum(-2)
     x = (scale * G)[..., :, None]

@@ -1,26 +1,27 @@
-"""Training runs: the run directory, the host loop around the jitted iteration, evaluation,
-metrics, checkpoints and resuming.
+"""Training runs: the host loop around the jitted iteration, evaluation, checkpoints, resuming,
+and the hooks called after each iteration call.
 
-A run directory holds:
+The run directory it writes (config.yaml, metrics.jsonl, checkpoints/, summary.json) and its
+readers are `stmax_mjx.runs`; `RunError`, `MetricsLog`, `read_metrics`, `load_run_config`,
+`prepare_run_dir`, `compile_key` and `default_preset` are importable from here too.
 
-    config.yaml       the resolved config
-    metrics.jsonl     one JSON line per iteration ({"kind": "train", ...}) and per evaluation
-                      ({"kind": "eval", "mode": "mean"|"sample"|"proposal", ...})
-    metrics.csv       the train lines as CSV;  eval.csv  the eval lines as CSV
-    checkpoints/      ckpt_<iteration>.msgpack (see `stmax_mjx.checkpoint`)
-    summary.json      written at the end: final evaluation, env steps, wall time, speed
+Hooks (`train(..., hooks=[...])`, like Brax's ``progress_fn``): callables ``hook(call)`` of a
+`IterationCall` (the config, the training state after the call, its last iteration, env steps,
+elapsed seconds and the call's logged records), run after each iteration call (after its
+evaluation, before its checkpoint); each may return records (dicts with a ``kind``) that go to
+metrics.jsonl. The training loop measures nothing else itself: the policy-gradient variance along
+training (``train.variance_every``) is the hook `stmax_mjx.variance.hook`, which `stmax train`
+attaches; a caller of `train` passes ``hooks=stmax_mjx.variance.hooks(cfg)`` for the same.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
-import os
 import pathlib
-import shutil
 import sys
 import time
+from collections.abc import Callable, Iterable, Sequence
 from concurrent import futures
 from typing import Any
 
@@ -28,22 +29,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stmax_mjx import checkpoint, config, sharding
+from stmax_mjx import checkpoint, config, runtime, sharding
 from stmax_mjx.ppo import PPO, TrainState
-from tasks import small_linalg
+from stmax_mjx.runs import (  # noqa: F401  (re-exported: their home was this module)
+    MetricsLog,
+    RunError,
+    compile_key,
+    default_preset,
+    load_run_config,
+    prepare_run_dir,
+    read_metrics,
+)
 
 # Evaluation keys are seeded apart from training's: train-time evaluation uses seed + this offset,
 # `stmax eval` and `stmax record` a stream folded from the same (`evaluate.episode_keys`).
 EVAL_SEED_OFFSET = 1_000_003
-
-
-class RunError(RuntimeError):
-    """A run directory cannot be used as asked (exists, missing, incomplete)."""
-
-
-def default_preset() -> str:
-    """``gpu`` when JAX sees an accelerator, else ``cpu``."""
-    return "cpu" if jax.default_backend() == "cpu" else "gpu"
 
 
 def seed_keys(cfg: config.Config) -> jax.Array:
@@ -61,7 +61,7 @@ class Trainer:
     """Compiled functions of one config, shared by training, resuming and evaluation."""
 
     def __init__(self, cfg: config.Config):
-        small_linalg.install_from_env()  # before anything is lowered (see tasks/small_linalg.py)
+        runtime.setup()  # before anything is lowered (see stmax_mjx/runtime.py)
         self.cfg = cfg
         self.ppo = PPO(cfg)
         # Over N > 1 devices: the state's shardings (`stmax_mjx.sharding`), pinned on the inputs and
@@ -188,18 +188,6 @@ def enable_compile_cache(path: pathlib.Path | str) -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-def compile_key(cfg: config.Config) -> config.Config:
-    """``cfg`` with the keys that only the host loop reads (seed, evaluation and checkpoint
-    cadence, and the run length where no schedule depends on it) set to their defaults: configs
-    with the same key share one `Trainer` and its compiled functions. The seed is an argument of
-    the compiled functions (`seed_keys`, `eval_keys` take it from the run's own config)."""
-    host = dataclasses.replace(cfg.train, seed=0, checkpoint_every=1, keep_checkpoints=1,
-                               variance_every=0, devices=sharding.resolve(cfg))
-    if cfg.ppo.lr_schedule == "constant":
-        host = dataclasses.replace(host, total_env_steps=1)
-    return dataclasses.replace(cfg, train=host, eval=dataclasses.replace(cfg.eval, every=0))
-
-
 def eval_record(returns: np.ndarray, mode: str, iteration: int, env_steps: int,
                 elapsed: float) -> dict[str, Any]:
     """Mean and spread of returns (seeds, envs) over envs and seeds."""
@@ -212,80 +200,6 @@ def eval_record(returns: np.ndarray, mode: str, iteration: int, env_steps: int,
         "seed_std": float(per_seed.std()), "per_seed_mean": [float(x) for x in per_seed],
         "episodes": int(returns.size),
     }
-
-
-class MetricsLog:
-    """Appends to metrics.jsonl, metrics.csv (train) and eval.csv (eval)."""
-
-    TRAIN_CSV, EVAL_CSV, JSONL = "metrics.csv", "eval.csv", "metrics.jsonl"
-    VARIANCE_CSV = "variance.csv"
-
-    def __init__(self, run_dir: pathlib.Path):
-        self.dir = run_dir
-
-    def write(self, record: dict[str, Any]) -> None:
-        with open(self.dir / self.JSONL, "a") as f:
-            f.write(json.dumps(record) + "\n")
-        self._write_csv(record)
-
-    def _write_csv(self, record: dict[str, Any]) -> None:
-        name = {"eval": self.EVAL_CSV, "variance": self.VARIANCE_CSV}.get(record["kind"], self.TRAIN_CSV)
-        row = {k: v for k, v in record.items() if not isinstance(v, list)}
-        path = self.dir / name
-        new = not path.exists()
-        with open(path, "a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(row))
-            if new:
-                w.writeheader()
-            w.writerow(row)
-
-    def truncate(self, iteration: int) -> None:
-        """Drop records after ``iteration`` (a resumed run recomputes them). metrics.jsonl is
-        replaced atomically, then the CSVs are rebuilt from it: a process killed meanwhile keeps
-        every record up to ``iteration``, and the next resume rebuilds the CSVs again."""
-        records = [r for r in read_metrics(self.dir) if r["iteration"] <= iteration]
-        tmp = self.dir / f".{self.JSONL}.tmp-{os.getpid()}"
-        with open(tmp, "w") as f:
-            f.write("".join(json.dumps(r) + "\n" for r in records))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.dir / self.JSONL)
-        for name in (self.TRAIN_CSV, self.EVAL_CSV, self.VARIANCE_CSV):
-            (self.dir / name).unlink(missing_ok=True)
-        for r in records:
-            self._write_csv(r)
-
-
-def read_metrics(run_dir: pathlib.Path | str) -> list[dict[str, Any]]:
-    path = pathlib.Path(run_dir) / MetricsLog.JSONL
-    if not path.is_file():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-
-
-def load_run_config(run_dir: pathlib.Path | str) -> config.Config:
-    path = pathlib.Path(run_dir) / "config.yaml"
-    if not path.is_file():
-        raise RunError(f"{run_dir} is not a run directory (no config.yaml)")
-    return config.from_run_dict(config.read_yaml(path))
-
-
-def prepare_run_dir(out: pathlib.Path, force: bool) -> None:
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        if not force:
-            raise RunError(f"run directory {out} already exists; choose another --out, "
-                           f"continue it with --resume {out}, or pass --force to overwrite it")
-        if out.is_dir():
-            shutil.rmtree(out)
-        else:
-            out.unlink()
-    out.mkdir(parents=True, exist_ok=True)
-    probe = out / ".write-test"
-    try:
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise RunError(f"cannot write to {out}: {e}") from None
 
 
 def _mean_over_seeds(metrics: dict[str, jax.Array]) -> dict[str, float]:
@@ -306,13 +220,51 @@ def device_peak_bytes() -> int | None:
     return int(stats["peak_bytes_in_use"]) if stats and "peak_bytes_in_use" in stats else None
 
 
+@dataclasses.dataclass(frozen=True)
+class IterationCall:
+    """What a training hook sees after an iteration call (`train`'s ``hooks``).
+
+    Attributes:
+      cfg: the run's config.
+      state: the training state after the call (all seeds; on the trainer's devices).
+      iteration: the call's last iteration (1-based; ``train.iterations_per_call`` per call).
+      env_steps: env steps per seed up to it.
+      elapsed: seconds of training so far (a resumed run counts its earlier time).
+      records: the records this call logged so far (its train rows, then its eval rows).
+    """
+
+    cfg: config.Config
+    state: TrainState
+    iteration: int
+    env_steps: int
+    elapsed: float
+    records: tuple[dict[str, Any], ...]
+
+
+# ``hook(call) -> records or None``; each record a JSON-ready dict with ``kind`` (its ``iteration``,
+# ``env_steps`` and ``time`` are filled in from the call where it has none).
+Hook = Callable[[IterationCall], Iterable[dict[str, Any]] | None]
+
+
+def _hook_record(r: dict[str, Any], call: IterationCall) -> dict[str, Any]:
+    if "kind" not in r:
+        raise RunError(f"a training hook returned a record without 'kind': {sorted(r)}")
+    return {"kind": r["kind"], "iteration": call.iteration, "env_steps": call.env_steps,
+            "time": call.elapsed, **r}
+
+
 def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
           progress: bool = True, resume: bool = False, stop_after: int | None = None,
-          devices: int | None = None) -> dict[str, Any]:
+          devices: int | None = None, hooks: Sequence[Hook] = ()) -> dict[str, Any]:
     """Train ``cfg`` into run directory ``out`` (or continue it with ``resume``).
 
     ``stop_after``: stop after this many iterations of this call (for tests of resuming).
     ``devices``: on resume, the device count to continue on (``train.devices``; default the run's).
+    ``hooks``: called in order after each iteration call, after its evaluation and before its
+    checkpoint, with an `IterationCall`; the records each returns are logged to metrics.jsonl
+    (see the module docstring). ``train.variance_every`` is honoured only through its hook: pass
+    ``hooks=stmax_mjx.variance.hooks(cfg)`` (as `stmax train` does); without it no variance rows are
+    written. On resume ``cfg`` is the run's own (the hooks see it in ``call.cfg``).
     Returns the summary (also written to ``summary.json`` when the run completes).
     """
     out = pathlib.Path(out)
@@ -356,8 +308,8 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
     # by the dispatch of the next.
     t_mark = time.perf_counter()
 
-    def finish(it: int, metrics: dict[str, jax.Array]) -> None:
-        """Log the call that ended with iteration ``it``."""
+    def finish(it: int, metrics: dict[str, jax.Array]) -> list[dict[str, Any]]:
+        """Log the call that ended with iteration ``it``; returns its records."""
         nonlocal compile_time, steady_time, t_mark
         fetched = jax.device_get(metrics)
         now = time.perf_counter()
@@ -368,6 +320,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
             steady_time += dt
         per_iter = [fetched] if k == 1 else [{n: v[j] for n, v in fetched.items()}
                                              for j in range(k)]
+        records = []
         for j, m in enumerate(per_iter):
             metrics = _mean_over_seeds(m)
             i = it - k + 1 + j
@@ -375,6 +328,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
                       "time": prior_time + now - t0 - dt * (k - 1 - j) / k,  # spread over the call
                       "sps": k * steps_per_iter * cfg.train.num_seeds / dt, **metrics}
             log.write(record)
+            records.append(record)
         if bar is not None:
             bar.update(k * steps_per_iter)
             post = {"sps": f"{record['sps']:.3g}"}
@@ -383,26 +337,29 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
             if last_eval is not None:
                 post["eval"] = f"{last_eval:.1f}"
             bar.set_postfix(post, refresh=False)
+        return records
 
+    hooks = list(hooks)
     for it in range(start + k, end + 1, k):  # `it`: the last iteration of the call
         ts, metrics = trainer.run_iteration(ts)
-        finish(it, metrics)
+        records = finish(it, metrics)
         do_eval = bool(cfg.eval.every) and (it % cfg.eval.every == 0 or it == n_iter)
         do_ckpt = it % cfg.train.checkpoint_every == 0 or it == end
-        do_var = bool(cfg.train.variance_every) and it % cfg.train.variance_every == 0
-        if not (do_eval or do_ckpt or do_var):
+        if not (do_eval or do_ckpt or hooks):
             continue
         env_steps = it * steps_per_iter
         elapsed = prior_time + time.perf_counter() - t0
         if do_eval:
             returns = trainer.evaluate(ts, eval_keys(cfg, it))
             for mode, r in returns.items():
-                log.write(eval_record(r, mode, it, env_steps, elapsed))
+                records.append(eval_record(r, mode, it, env_steps, elapsed))
+                log.write(records[-1])
             last_eval = float(returns["mean"].mean())
-        if do_var:  # the figures of `stmax variance` at the current parameters (docs/variance.md)
-            from stmax_mjx import variance
-
-            log.write(variance.training_record(cfg, ts, it, env_steps, elapsed))
+        if hooks:
+            call = IterationCall(cfg, ts, it, env_steps, elapsed, tuple(records))
+            for hook in hooks:
+                for r in hook(call) or ():
+                    log.write(_hook_record(r, call))
         if do_ckpt:
             checkpoint.save(ckpt_dir, it, ts, {**meta, "env_steps": env_steps,
                                                "time": prior_time + time.perf_counter() - t0},

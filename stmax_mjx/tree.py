@@ -4,17 +4,20 @@ For a root state ``s`` the tree has ``K = branching[0]`` root candidates ``a_1..
 proposal, then levels ``2..d`` where every frontier node is copied ``branching[l-1]`` times and each copy
 takes an action of the behaviour policy (``proposal``: a sample of the proposal at that node;
 ``gaussian``: the parent edge's action plus fixed-sigma noise, clipped to the box; ``uniform``: uniform in
-the box). One edge is one agent step of the task (``task.step``, substeps included). Each level is one
-batched call of ``task.step`` over the whole frontier (under ``vmap`` over envs, with
+the box). One edge holds its action for ``edge_steps = m`` agent steps of the task (``task.step``,
+substeps included; m = 1 by default). Each of an edge's m steps is one batched call of ``task.step``
+over the whole frontier (under ``vmap`` over envs, with
 `flat_batched`, one call on the flattened envs x frontier batch). Depth and
 widths are static; no Python loop runs over envs, nodes or samples.
 
-A leaf's partial return is ``R = sum_{t<d} gamma^t r_t`` along its path; ``alive`` says whether the path
-reached depth d without terminating (then the leaf bootstraps: ``G = R + gamma^d W(s_d)``). Only
+A leaf's partial return is ``R = sum_{t<H} gamma^t r_t`` along its path, over its ``H = d m`` control
+steps (gamma per control step); ``alive`` says whether the path reached depth d without terminating
+(then the leaf bootstraps: ``G = R + gamma^H W(s_d)``). A termination inside an edge ends the path at
+that step: the terminating step pays its reward, the rest of the edge and the path pay nothing. Only
 termination ends a path: the episode's time limit is not part of the dynamics, so a path that
 crosses it goes on (and bootstraps) as the value target of GAE does at a truncation. A node whose
 physics became non-finite is terminated and invalid. With ``max_width`` a level that would exceed it keeps
-``max_width`` nodes sampled without replacement (Gumbel top-k) from ``softmax(R + gamma^l W(node))``,
+``max_width`` nodes sampled without replacement (Gumbel top-k) from ``softmax(R + gamma^(l m) W(node))``,
 each survivor keeping its root candidate.
 """
 
@@ -51,6 +54,7 @@ class TreeShape:
       max_width: prune levels wider than this (0: never).
       gaussian_sigma: noise of the ``gaussian`` behaviour, as a fraction of the action box half-width.
       mean_candidate: root candidate 1 is the proposal mean instead of a sample.
+      edge_steps: control steps each edge holds its action for (m).
     """
 
     branching: tuple[int, ...]
@@ -58,6 +62,7 @@ class TreeShape:
     max_width: int = 0
     gaussian_sigma: float = 0.3
     mean_candidate: bool = False
+    edge_steps: int = 1
 
     def __post_init__(self) -> None:
         """Every check of the tree's settings (the config reports them under ``tree.<key>``)."""
@@ -70,12 +75,20 @@ class TreeShape:
         if self.max_width and self.max_width < self.branching[0]:
             raise TreeShapeError("max_width", f"{self.max_width} is below the root width "
                                  f"{self.branching[0]} (the root candidates are never pruned)")
+        if isinstance(self.edge_steps, bool) or not isinstance(self.edge_steps, int) \
+                or self.edge_steps < 1:
+            raise TreeShapeError("edge_steps", f"must be an integer >= 1, got {self.edge_steps!r}")
         if not self.gaussian_sigma > 0:
             raise TreeShapeError("gaussian_sigma", f"must be > 0, got {self.gaussian_sigma}")
 
     @property
     def depth(self) -> int:
         return len(self.branching)
+
+    @property
+    def horizon(self) -> int:
+        """Control steps from the root to a leaf, ``depth x edge_steps``."""
+        return self.depth * self.edge_steps
 
     @property
     def num_candidates(self) -> int:
@@ -107,6 +120,11 @@ class TreeShape:
             n = min(n * b, self.max_width) if self.max_width else n * b
         return total
 
+    @property
+    def task_steps(self) -> int:
+        """Task steps of one expansion: every edge steps its node ``edge_steps`` times."""
+        return self.edges * self.edge_steps
+
 
 @struct.dataclass
 class Tree:
@@ -119,7 +137,8 @@ class Tree:
       candidates: (K, A) root candidate actions in the box.
       log_prob: (K,) log-probability of each candidate under the proposal that drew it.
       leaf_obs: (L, D) observation at each leaf (raw; normalise before scoring).
-      partial_return: (L,) ``sum_{t<d} gamma^t r_t`` along the path (nothing after an episode end).
+      partial_return: (L,) ``sum_{t<H} gamma^t r_t`` along the path's H = depth x edge_steps control
+        steps (nothing after a termination).
       alive: (L,) the path reached depth d without terminating (the leaf bootstraps).
       leaf_candidate: (L,) int32 index of the leaf's root candidate.
       valid: (L,) bool, no node on the path became non-finite.
@@ -175,6 +194,26 @@ def _take(tree_of_arrays, idx: jax.Array):
     return jax.tree.map(lambda x: x[idx], tree_of_arrays)
 
 
+def _hold(step: StepFn, nodes: State, action: jax.Array, alive: jax.Array, valid: jax.Array, m: int,
+          gamma: float, reward_scale: float) -> tuple[State, jax.Array, jax.Array, jax.Array]:
+    """Control steps 2..m of a held edge whose first step has been taken: ``action`` stepped m - 1
+    more times (one ``lax.scan``, so the physics compiles once whatever m). Returns the nodes, the
+    edge's reward from its second step on, ``sum_{j=1..m-1} gamma^j c r_j`` (a reward counts while
+    the path is alive before its step: the terminating step pays, later ones do not), and the
+    updated ``alive`` and ``valid``."""
+
+    def body(carry, j):
+        nodes, total, alive, valid = carry
+        nodes = step(nodes, action)
+        total = total + jnp.power(gamma, j) * reward_scale * jnp.where(alive, nodes.reward, 0.0)
+        return (nodes, total, alive & ~nodes.terminated, valid & ~nodes.nonfinite), None
+
+    zero = jnp.zeros(alive.shape, jnp.result_type(nodes.reward))
+    (nodes, total, alive, valid), _ = jax.lax.scan(
+        body, (nodes, zero, alive, valid), jnp.arange(1, m, dtype=jnp.float32))
+    return nodes, total, alive, valid
+
+
 def expand(
     shape: TreeShape,
     step: StepFn,
@@ -191,15 +230,16 @@ def expand(
     """Expand the sampled tree below one root ``State`` (``vmap`` this over envs).
 
     ``step`` is the task's step over a batch of nodes (``jax.vmap(task.step)``); each level calls it
-    once on the whole frontier.
+    ``shape.edge_steps`` times on the whole frontier.
 
     ``reward_scale`` multiplies the rewards summed into the partial returns (the learner's reward
     scaling, so that returns and the value leaf are in the same units). ``score`` (the leaf score on
     raw observations) is needed only for pruning. ``return_children``: also return the K states the
-    root candidates reached (level 1, (K,)), from which the chosen one can be executed without
-    stepping it again.
+    root candidates reached after one control step (the first step of level 1, (K,)), from which the
+    chosen one can be executed without stepping it again.
     """
     K = shape.num_candidates
+    m = shape.edge_steps
     keys = jax.random.split(key, 2 * shape.depth + 1)
     obs = jnp.broadcast_to(root.obs, (K,) + root.obs.shape)
     u, cand, logp = propose(obs, keys[0])
@@ -207,10 +247,13 @@ def expand(
         u0, a0, lp0 = propose(obs[:1], keys[0], mean=True)
         u, cand, logp = u.at[0].set(u0[0]), cand.at[0].set(a0[0]), logp.at[0].set(lp0[0])
     nodes = step(jax.tree.map(lambda x: jnp.broadcast_to(x, (K,) + x.shape), root), cand)
-    children = nodes
+    children = nodes  # after the first control step: what executing a candidate reaches
     ret = reward_scale * nodes.reward
     alive = ~nodes.terminated  # a time limit is not part of the dynamics: only termination ends a path
     valid = ~nodes.nonfinite
+    if m > 1:
+        nodes, held, alive, valid = _hold(step, nodes, cand, alive, valid, m, gamma, reward_scale)
+        ret = ret + held
     origin = jnp.arange(K, dtype=jnp.int32)
     action = cand
     for level in range(1, shape.depth):
@@ -227,12 +270,15 @@ def expand(
         else:
             action = jax.random.uniform(k_act, action.shape, minval=action_low, maxval=action_high)
         nodes = step(nodes, action)
-        ret = ret + (gamma**level) * reward_scale * jnp.where(alive, nodes.reward, 0.0)
+        ret = ret + (gamma ** (level * m)) * reward_scale * jnp.where(alive, nodes.reward, 0.0)
         alive = alive & ~nodes.terminated
         valid = valid & ~nodes.nonfinite
+        if m > 1:
+            nodes, held, alive, valid = _hold(step, nodes, action, alive, valid, m, gamma, reward_scale)
+            ret = ret + (gamma ** (level * m)) * held
         if shape.max_width and n > shape.max_width:
             w = score(nodes.obs) if score is not None else jnp.zeros(n)
-            priority = ret + (gamma ** (level + 1)) * jnp.where(alive, w, 0.0)
+            priority = ret + (gamma ** ((level + 1) * m)) * jnp.where(alive, w, 0.0)
             priority = jnp.where(valid, priority, -jnp.inf)
             gumbel = jax.random.gumbel(k_prune, (n,))
             _, keep = jax.lax.top_k(priority + gumbel, shape.max_width)

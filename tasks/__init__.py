@@ -4,16 +4,17 @@
     tasks.names()                      # ['acrobot-swingup', ...]
     task = tasks.load("cartpole-swingup")
     state = task.reset(jax.random.key(0)); state = task.step(state, action)
+
+Importing `tasks` changes no global state. Code that steps tasks outside the library's entry points
+calls ``stmax_mjx.runtime.setup()`` first: it installs MuJoCo's contact geometry where MJX's differs
+(`tasks.mjx_contacts`) and the small-matrix linear algebra (`tasks.small_linalg`).
 """
 
 from __future__ import annotations
 
 import importlib
 
-from tasks import mjx_contacts
 from tasks.base import ModelEdit, State, Task
-
-mjx_contacts.install()  # MuJoCo's contact geometry where MJX's differs (tasks/mjx_contacts.py)
 
 # name -> (module, class). Modules are imported on first use.
 _REGISTRY: dict[str, tuple[str, str]] = {

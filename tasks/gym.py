@@ -40,11 +40,17 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 import tasks
-from tasks import small_linalg
 from tasks.base import State, Task
 from tasks.batched import BatchedEnv, BatchState
 
 ENV_ID_FORMAT = "stmax/{}-v0"
+
+
+def _setup() -> None:
+    """The library's process set-up (`stmax_mjx.runtime.setup`), at environment construction."""
+    from stmax_mjx import runtime
+
+    runtime.setup()
 
 
 def env_id(name: str) -> str:
@@ -129,7 +135,7 @@ class TaskEnv(_HoldsState, gymnasium.Env):
     ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        small_linalg.install_from_env()  # before the step is lowered (see tasks/small_linalg.py)
+        _setup()  # before the step is lowered (see stmax_mjx/runtime.py)
         self.task_name = task_name
         self.task = tasks.load(task_name)
         self._reset_fn, self._step_fn = _single_fns(task_name)
@@ -280,7 +286,7 @@ class TaskVectorEnv(_HoldsState, VectorEnv):
     ):
         if kwargs.pop("render_mode", None) is not None:
             raise ValueError("TaskVectorEnv does not render; use TaskEnv")
-        small_linalg.install_from_env()  # before the step is lowered (see tasks/small_linalg.py)
+        _setup()  # before the step is lowered (see stmax_mjx/runtime.py)
         if kwargs:
             raise TypeError(f"unexpected arguments {sorted(kwargs)}")
         modes = (AutoresetMode.SAME_STEP, AutoresetMode.NEXT_STEP)

@@ -1,4 +1,4 @@
-"""MuJoCo's contact geometry on MJX where MJX's own differs (installed when `tasks` is imported).
+"""MuJoCo's contact geometry on MJX where MJX's own differs (installed by `stmax_mjx.runtime.setup`).
 
 - Capsule-plane frame. MuJoCo takes the first tangent of a capsule-plane contact from the capsule's
   axis: its component orthogonal to the plane normal, normalised (``mjc_PlaneCapsule`` sets the
@@ -16,7 +16,9 @@
   (docs/tasks/manipulator.md).
 
 `install` replaces the two MJX collision functions by ones with MuJoCo's geometry (same contact
-count and layout) and is idempotent.
+count and layout) and is idempotent; `replaced` gives MJX's own functions back (for comparisons).
+Importing this module changes nothing: `stmax_mjx.runtime.setup` installs it (the entry points call
+it; see there).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ with contextlib.redirect_stdout(io.StringIO()):  # mujoco.mjx prints when the op
 _PLANE_CAPSULE = (GeomType.PLANE, GeomType.CAPSULE)
 _SPHERE_CAPSULE = (GeomType.SPHERE, GeomType.CAPSULE)
 _MIN_NORM = 1e-15  # mju_normalize3's mjMINVAL: below it MuJoCo's tangent becomes (1, 0, 0)
+_MJX_OWN: dict = {}  # MJX's functions that `install` replaced, by geom-type pair
 
 
 @collision_primitive.collider(ncon=2)
@@ -64,6 +67,23 @@ def sphere_capsule(sphere: collision_primitive.GeomInfo, cap: collision_primitiv
 
 
 def install() -> None:
-    """Use `plane_capsule` and `sphere_capsule` for every MJX collision traced from now on."""
-    collision_driver._COLLISION_FUNC[_PLANE_CAPSULE] = plane_capsule
-    collision_driver._COLLISION_FUNC[_SPHERE_CAPSULE] = sphere_capsule
+    """Use `plane_capsule` and `sphere_capsule` for every MJX collision traced from now on
+    (idempotent)."""
+    table = collision_driver._COLLISION_FUNC
+    for pair, fn in ((_PLANE_CAPSULE, plane_capsule), (_SPHERE_CAPSULE, sphere_capsule)):
+        if table.get(pair) is not fn:
+            _MJX_OWN[pair] = table.get(pair)
+            table[pair] = fn
+
+
+def installed() -> bool:
+    """Whether `install` has put MuJoCo's geometry in place."""
+    table = collision_driver._COLLISION_FUNC
+    return table.get(_PLANE_CAPSULE) is plane_capsule and table.get(_SPHERE_CAPSULE) is sphere_capsule
+
+
+def replaced() -> dict:
+    """``{geom-type pair: MJX's own collision function}`` of the pairs that `install` replaces."""
+    if _MJX_OWN:
+        return dict(_MJX_OWN)
+    return {pair: collision_driver._COLLISION_FUNC[pair] for pair in (_PLANE_CAPSULE, _SPHERE_CAPSULE)}

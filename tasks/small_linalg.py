@@ -28,15 +28,15 @@ column or row, vectorised over the batch and the row), whose compile time does n
 size as the unrolled code's does (it grows with the cube of the size). Complex matrices keep JAX's
 lowering.
 
-Nothing is installed on import. `install_from_env` is called explicitly where MJX physics is
-compiled: the ``stmax`` command (`stmax_mjx.cli.main`), `stmax_mjx.train.Trainer`,
-`stmax_mjx.evaluate.load_policy`, the gymnasium environments (`tasks.gym`), the benchmarks and the
-tests (tests/conftest.py). It installs ``cpu`` unless ``STMAX_SMALL_LINALG=0``, and ``cuda`` too
-when ``STMAX_SMALL_LINALG=1`` (off by default there: its GPU speed-up is not measured). Code that
-compiles task steps itself calls it first:
+Nothing is installed on import. `stmax_mjx.runtime.setup` calls `install_from_env` before MJX
+physics is compiled: the ``stmax`` command, `stmax_mjx.train.Trainer`, `stmax_mjx.evaluate.load_policy`,
+the gymnasium environments (`tasks.gym`), the benchmarks and the tests (tests/conftest.py) call it.
+It installs ``cpu`` unless ``STMAX_SMALL_LINALG=0``, and ``cuda`` too when ``STMAX_SMALL_LINALG=1``
+(off by default there: its GPU speed-up is not measured). Code that compiles task steps itself calls
+it first:
 
-    from tasks import small_linalg
-    small_linalg.install_from_env()
+    from stmax_mjx import runtime
+    runtime.setup()
 """
 
 from __future__ import annotations

@@ -27,9 +27,9 @@ jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
-from tasks import small_linalg  # noqa: E402
+from stmax_mjx import runtime  # noqa: E402
 
-small_linalg.install_from_env()  # as the library's entry points do (see tasks/small_linalg.py)
+runtime.setup()  # as the library's entry points do (see stmax_mjx/runtime.py)
 
 
 @pytest.fixture(scope="module")

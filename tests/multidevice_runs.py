@@ -55,9 +55,9 @@ def main(out: pathlib.Path) -> None:
         jax.config.update("jax_compilation_cache_dir", cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    from tasks import small_linalg
+    from stmax_mjx import runtime
 
-    small_linalg.install_from_env()
+    runtime.setup()
     from stmax_mjx import config, sharding, train
 
     assert jax.device_count() == DEVICES, jax.devices()

@@ -7,7 +7,7 @@ import json
 import pytest
 
 import tasks
-from stmax_mjx import cli
+from stmax_mjx import cli, runtime
 
 
 def test_tasks_json(capsys):
@@ -44,11 +44,11 @@ def test_headless_gl_default_only_where_egl_loads(monkeypatch):
 
     monkeypatch.delenv("MUJOCO_GL", raising=False)
     monkeypatch.setattr(ctypes, "CDLL", missing)
-    cli._default_headless_gl()
+    runtime.default_headless_gl()
     assert "MUJOCO_GL" not in os.environ
     monkeypatch.setattr(ctypes, "CDLL", lambda name, *args, **kwargs: object())
-    cli._default_headless_gl()
+    runtime.default_headless_gl()
     assert os.environ["MUJOCO_GL"] == "egl"
     monkeypatch.setenv("MUJOCO_GL", "osmesa")  # a user's choice is kept
-    cli._default_headless_gl()
+    runtime.default_headless_gl()
     assert os.environ["MUJOCO_GL"] == "osmesa"

@@ -325,7 +325,7 @@ def test_softtreemax_policy_records_candidates(recorded):
                                 axis=2)[:, :, 0]
     np.testing.assert_array_equal(traj["actions"], chosen)
     stats = summary["policy_stats"]
-    assert stats["tree_edges"] == 4 + 1 and stats["physics_steps"] == 5 * task.n_substeps
+    assert stats["task_steps"] == 4 + 1 and stats["physics_steps"] == 5 * task.n_substeps
     assert 0 <= stats["entropy"] <= np.log(K) + 1e-5
     assert summary["tree"]["edges"] == 4 and summary["depth"] == 1
 

@@ -12,7 +12,7 @@ import jax
 import mujoco
 import numpy as np
 
-import tasks  # noqa: F401  (installs tasks.mjx_contacts)
+import tasks  # noqa: F401  (tests/conftest.py installs tasks.mjx_contacts: runtime.setup)
 from tasks.base import mjx
 
 _PLANE_XML = """

@@ -34,8 +34,9 @@ def full_run(tmp_path_factory):
 
 
 def test_run_directory_contents(full_run):
-    for name in ("config.yaml", "metrics.jsonl", "metrics.csv", "eval.csv", "summary.json"):
+    for name in ("config.yaml", "metrics.jsonl", "summary.json"):
         assert (full_run / name).is_file(), name
+    assert not list(full_run.glob("*.csv"))  # metrics.jsonl is the one file of the rows
     summary = json.loads((full_run / "summary.json").read_text())
     assert summary["complete"] and summary["iterations"] == 6 and summary["num_seeds"] == 2
     evals = [r for r in train.read_metrics(full_run) if r["kind"] == "eval"]
@@ -244,8 +245,8 @@ def test_interrupted_write_leaves_last_checkpoint_loadable(full_run, tmp_path, m
 
 def test_resume_killed_while_dropping_records_keeps_the_earlier_ones(tmp_path, monkeypatch):
     """A resume drops the records after its checkpoint; killed while it does, it keeps every record
-    up to the checkpoint, and the next resume rebuilds the CSVs from them."""
-    import csv
+    it had (metrics.jsonl is replaced atomically), and the next resume drops them."""
+    import os
 
     log = train.MetricsLog(tmp_path)
     records = [{"kind": "train", "iteration": i, "loss": i / 7} for i in (1, 2, 3)]
@@ -253,16 +254,38 @@ def test_resume_killed_while_dropping_records_keeps_the_earlier_ones(tmp_path, m
     for r in records:
         log.write(r)
     with monkeypatch.context() as m, pytest.raises(KeyboardInterrupt):
-        m.setattr(csv.DictWriter, "writerow", lambda *a: (_ for _ in ()).throw(KeyboardInterrupt))
-        log.truncate(2)  # killed while it writes the CSVs
-    assert train.read_metrics(tmp_path) == records[:3]
+        m.setattr(os, "replace", lambda *a: (_ for _ in ()).throw(KeyboardInterrupt))
+        log.truncate(2)  # killed before the new file takes the old one's place
+    assert train.read_metrics(tmp_path) == records
     log.truncate(2)
     assert train.read_metrics(tmp_path) == records[:3]
-    with open(tmp_path / "metrics.csv") as f:
-        rows = [(int(r["iteration"]), float(r["loss"])) for r in csv.DictReader(f)]
-    assert rows == [(1, 1 / 7), (2, 2 / 7)]
-    with open(tmp_path / "eval.csv") as f:
-        assert [float(r["return_mean"]) for r in csv.DictReader(f)] == [1.5]
+    assert [p.name for p in tmp_path.iterdir() if not p.name.startswith(".")] == ["metrics.jsonl"]
+
+
+def test_hooks_run_after_each_call_and_log_their_records(full_run, tmp_path):
+    """`train(..., hooks=[...])`: each hook sees every call (its state, iteration, env steps and the
+    call's records, eval rows included) and what it returns goes to metrics.jsonl, with the
+    iteration, env steps and time filled in."""
+    calls = []
+
+    def hook(call):
+        calls.append((call.iteration, call.env_steps, [r["kind"] for r in call.records]))
+        assert jax.tree.leaves(call.state.params)[0].shape[0] == 2  # seeds
+        return [{"kind": "probe", "n": len(calls)}] if call.iteration % 3 == 0 else None
+
+    out = tmp_path / "run"
+    train.train(_cfg(), out, progress=False, hooks=[hook])
+    steps = _cfg().batch_size
+    assert calls == [(i, i * steps, ["train"] + ["eval"] * 2 * (i % 2 == 0)) for i in range(1, 7)]
+    probes = [r for r in train.read_metrics(out) if r["kind"] == "probe"]
+    assert [(r["iteration"], r["env_steps"], r["n"]) for r in probes] == [(3, 3 * steps, 3),
+                                                                         (6, 6 * steps, 6)]
+    assert all(isinstance(r["time"], float) for r in probes)
+    def evals(run):  # the same run as without the hook
+        return [{k: v for k, v in r.items() if k != "time"} for r in train.read_metrics(run)
+                if r["kind"] == "eval"]
+
+    assert evals(out) == evals(full_run)
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):

@@ -154,8 +154,8 @@ def no_compile(monkeypatch):
         raise AssertionError("compiled before the input was checked")
 
     monkeypatch.setattr(variance.Measurement, "__init__", refuse)
-    monkeypatch.setattr(variance, "initial_source", refuse)
-    monkeypatch.setattr(variance, "load_source", refuse)
+    monkeypatch.setattr(variance.command, "initial_source", refuse)
+    monkeypatch.setattr(variance.command, "load_source", refuse)
 
 
 def _fake_run(tmp_path: pathlib.Path, ckpt_task: str) -> pathlib.Path:
@@ -212,26 +212,26 @@ def test_at_return_picks_first_checkpoint_per_seed(tmp_path):
         variance.at_return_checkpoints(run, cfg, 1.5)
 
 
-# -- along training: the rows, their CSV and the plot -------------------------------------------------
+# -- along training: the rows and the plot -----------------------------------------------------------
 
 
 def test_variance_rows_logged_and_plotted(tmp_path):
-    """``{"kind": "variance"}`` rows go to metrics.jsonl and variance.csv (not the train CSV), and
-    `stmax plot` draws their proposal figure beside the return."""
-    from stmax_mjx import plot, train
+    """``{"kind": "variance"}`` rows go to metrics.jsonl (no CSV beside it), and `stmax plot` draws
+    their proposal figure beside the return."""
+    from stmax_mjx import plot, runs, train
 
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.yaml").write_text(config.dump(config.load("cartpole-swingup", preset="cpu")))
-    log = train.MetricsLog(run)
+    log = runs.MetricsLog(run)
     ys = [4.0, 2.0, 1.0]
     for i, y in enumerate(ys, start=1):
         log.write({"kind": "train", "iteration": i, "env_steps": 100 * i, "time": i, "loss": 0.5})
         log.write(train.eval_record(np.full((1, 2), 10.0 * i), "mean", i, 100 * i, float(i)))
         log.write({"kind": "variance", "iteration": i, "env_steps": 100 * i, "time": float(i),
                    "proposal/normalized_variance": y, "proposal/normalized_variance_ci": [y / 2, 2 * y]})
-    assert "normalized" not in (run / "metrics.csv").read_text()
-    assert (run / "variance.csv").read_text().count("\n") == 4
+    assert [r["kind"] for r in runs.read_metrics(run)].count("variance") == 3
+    assert not list(run.glob("*.csv"))
     curve = plot.variance_curve(run)
     np.testing.assert_array_equal(curve["y"], ys)
     np.testing.assert_array_equal(curve["high"], [2 * y for y in ys])

@@ -1,0 +1,109 @@
+"""Run directories: their layout, their metrics log, their config, and the compile key of a config.
+
+A run directory (`stmax train`, `stmax_mjx.train.train`) holds:
+
+    config.yaml       the resolved config
+    metrics.jsonl     one JSON line per record: per iteration ({"kind": "train", ...}), per
+                      evaluation ({"kind": "eval", "mode": "mean"|"sample"|"proposal", ...}) and
+                      whatever the training hooks add (e.g. {"kind": "variance", ...})
+    checkpoints/      ckpt_<iteration>.msgpack (see `stmax_mjx.checkpoint`)
+    summary.json      written at the end: final evaluation, env steps, wall time, speed
+
+This module imports no other module of the library but `config` and `sharding` (and JAX), so
+that every reader of run directories (training, evaluation, plots, the variance measurement,
+the benchmarks) can import it without importing the training loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import shutil
+from typing import Any
+
+import jax
+
+from stmax_mjx import config, sharding
+
+
+class RunError(RuntimeError):
+    """A run directory cannot be used as asked (exists, missing, incomplete)."""
+
+
+def default_preset() -> str:
+    """``gpu`` when JAX sees an accelerator, else ``cpu``."""
+    return "cpu" if jax.default_backend() == "cpu" else "gpu"
+
+
+def compile_key(cfg: config.Config) -> config.Config:
+    """``cfg`` with the keys that only the host loop reads (seed, evaluation and checkpoint
+    cadence, and the run length where no schedule depends on it) set to their defaults: configs
+    with the same key share one `Trainer` and its compiled functions. The seed is an argument of
+    the compiled functions (`seed_keys`, `eval_keys` take it from the run's own config)."""
+    host = dataclasses.replace(cfg.train, seed=0, checkpoint_every=1, keep_checkpoints=1,
+                               variance_every=0, devices=sharding.resolve(cfg))
+    if cfg.ppo.lr_schedule == "constant":
+        host = dataclasses.replace(host, total_env_steps=1)
+    return dataclasses.replace(cfg, train=host, eval=dataclasses.replace(cfg.eval, every=0))
+
+
+class MetricsLog:
+    """Appends records (JSON-ready dicts with ``kind`` and ``iteration``) to metrics.jsonl."""
+
+    JSONL = "metrics.jsonl"
+
+    def __init__(self, run_dir: pathlib.Path | str):
+        self.dir = pathlib.Path(run_dir)
+
+    def write(self, record: dict[str, Any]) -> None:
+        with open(self.dir / self.JSONL, "a") as f:
+            f.write(json.dumps(record) + "\n")
+
+    def truncate(self, iteration: int) -> None:
+        """Drop records after ``iteration`` (a resumed run recomputes them). metrics.jsonl is
+        replaced atomically: a process killed meanwhile keeps every record it had."""
+        records = [r for r in read_metrics(self.dir) if r["iteration"] <= iteration]
+        tmp = self.dir / f".{self.JSONL}.tmp-{os.getpid()}"
+        with open(tmp, "w") as f:
+            f.write("".join(json.dumps(r) + "\n" for r in records))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.dir / self.JSONL)
+
+
+def read_metrics(run_dir: pathlib.Path | str) -> list[dict[str, Any]]:
+    """Every record of a run's metrics.jsonl, in order ([] where it has none)."""
+    path = pathlib.Path(run_dir) / MetricsLog.JSONL
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def load_run_config(run_dir: pathlib.Path | str) -> config.Config:
+    """The config of a run directory (its config.yaml)."""
+    path = pathlib.Path(run_dir) / "config.yaml"
+    if not path.is_file():
+        raise RunError(f"{run_dir} is not a run directory (no config.yaml)")
+    return config.from_run_dict(config.read_yaml(path))
+
+
+def prepare_run_dir(out: pathlib.Path, force: bool) -> None:
+    """Make ``out`` an empty, writable run directory; one that exists and is not empty is refused
+    unless ``force`` (then it is removed first)."""
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        if not force:
+            raise RunError(f"run directory {out} already exists; choose another --out, "
+                           f"continue it with --resume {out}, or pass --force to overwrite it")
+        if out.is_dir():
+            shutil.rmtree(out)
+        else:
+            out.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    probe = out / ".write-test"
+    try:
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise RunError(f"cannot write to {out}: {e}") from None
