@@ -1,4 +1,5 @@
-"""Render the results tables of docs/benchmarks.md and README.md from the data in benchmarks/results/.
+"""Render the results tables of docs/benchmarks.md, docs/learning.md and README.md from the data in
+benchmarks/results/.
 
     python benchmarks/report.py            # rewrite every table in the docs from the data
     python benchmarks/report.py --check    # exit 1, naming each table, where the docs differ from the data
@@ -52,7 +53,7 @@ import yaml
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
-DOCS = (ROOT / "docs" / "benchmarks.md", ROOT / "README.md")
+DOCS = (ROOT / "docs" / "benchmarks.md", ROOT / "docs" / "learning.md", ROOT / "README.md")
 MIB = 2**20
 MANIFEST = "manifest.json"
 _BLOCK = re.compile(r"(<!-- report:([\w.-]+) -->\n)(.*?)(<!-- /report -->)", re.S)
@@ -872,7 +873,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--results", type=pathlib.Path, default=RESULTS,
                    help="results folder (default: %(default)s)")
     p.add_argument("--docs", type=pathlib.Path, nargs="+", default=list(DOCS),
-                   help="docs holding the tables (default: docs/benchmarks.md README.md)")
+                   help="docs holding the tables (default: docs/benchmarks.md docs/learning.md README.md)")
     args = p.parse_args(argv)
     stale, seen = [], set()
     try:

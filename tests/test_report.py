@@ -16,7 +16,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import report  # noqa: E402
 
-DOCS = [ROOT / "docs" / "benchmarks.md", ROOT / "README.md"]
+DOCS = [ROOT / "docs" / "benchmarks.md", ROOT / "docs" / "learning.md", ROOT / "README.md"]
 
 
 def test_committed_docs_match_the_committed_data(capsys):
@@ -112,7 +112,7 @@ def test_a_changed_number_in_the_data_fails_the_check(tmp_path, capsys):
     capsys.readouterr()
     assert report.main(args) == 1
     err = capsys.readouterr().err
-    assert "benchmarks.md: learning-cpu-depth differs" in err
+    assert "learning.md: learning-cpu-depth differs" in err
     assert "README.md: headline differs" in err
     assert "env-gpu" not in err
 
