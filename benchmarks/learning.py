@@ -49,7 +49,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 from _common import Precompiler  # noqa: E402
 
-from stmax_mjx import checkpoint, config, train  # noqa: E402
+from stmax_mjx import checkpoint, config, train, variance  # noqa: E402
 from stmax_mjx.tree import TreeShape  # noqa: E402
 
 
@@ -298,9 +298,9 @@ def main(argv: list[str] | None = None) -> int:
                         path = run_dir / "resumed.json"
                         held = json.loads(path.read_text()) if path.is_file() else []
                         path.write_text(json.dumps([*held, int(start)]))
-                        train.train(cfg, run_dir, progress=True, resume=True)
+                        train.train(cfg, run_dir, progress=True, resume=True, hooks=variance.hooks(cfg))
                     else:
-                        train.train(cfg, run_dir, force=True, progress=True)
+                        train.train(cfg, run_dir, force=True, progress=True, hooks=variance.hooks(cfg))
                     if compiled and "error" not in compiled:
                         (run_dir / "compile.json").write_text(json.dumps(compiled, indent=2))
                 results.append(result(run_dir, budgets))

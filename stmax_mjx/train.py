@@ -21,6 +21,7 @@ import json
 import pathlib
 import sys
 import time
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from concurrent import futures
 from typing import Any
@@ -263,8 +264,9 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
     ``hooks``: called in order after each iteration call, after its evaluation and before its
     checkpoint, with an `IterationCall`; the records each returns are logged to metrics.jsonl
     (see the module docstring). ``train.variance_every`` is honoured only through its hook: pass
-    ``hooks=stmax_mjx.variance.hooks(cfg)`` (as `stmax train` does); without it no variance rows are
-    written. On resume ``cfg`` is the run's own (the hooks see it in ``call.cfg``).
+    ``hooks=stmax_mjx.variance.hooks(cfg)`` (as `stmax train` does); without any hook no variance
+    rows are written (and a warning says so). On resume ``cfg`` is the run's own (the hooks see it
+    in ``call.cfg``).
     Returns the summary (also written to ``summary.json`` when the run completes).
     """
     out = pathlib.Path(out)
@@ -340,6 +342,10 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
         return records
 
     hooks = list(hooks)
+    if cfg.train.variance_every and not hooks:
+        warnings.warn("train.variance_every is measured by its hook: pass "
+                      "hooks=stmax_mjx.variance.hooks(cfg) to train() (no variance rows are written)",
+                      stacklevel=2)
     for it in range(start + k, end + 1, k):  # `it`: the last iteration of the call
         ts, metrics = trainer.run_iteration(ts)
         records = finish(it, metrics)
