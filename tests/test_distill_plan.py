@@ -151,7 +151,7 @@ def test_commands_of_undistilled_tree_runs_pin_distillation_off():
     """A results block's command reproduces its runs with today's defaults: the manifests record
     tree runs trained at distill_coef 0 (the default then) with ``tree.distill_coef=0``."""
     # the committed undistilled tree runs' commands, as rendered, pin it; the distilled ones do not
-    docs = (ROOT / "docs" / "benchmarks.md").read_text()
+    docs = (ROOT / "docs" / "learning.md").read_text()
     assert ("--depths 0,1,3 --branching 8,2,2 --set tree.distill_coef=0 eval.every=10 --out "
             "RUNS/cartpole-base`") in docs
     assert "--set eval.every=10 tree.distill_coef=0.1 --out RUNS/cartpole-distill0.1`" in docs
