@@ -73,7 +73,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
     evaluate.check_episodes(args.episodes)
     policy = evaluate.load_policy(args.run_dir, args.checkpoint, args.seed_index,
-                                  tree_free=args.policy == "proposal")
+                                  tree_free=args.policy == "proposal", tree=args.set)
     result = evaluate.evaluate(policy, args.episodes, args.mode, args.seed, args.backend)
     print(json.dumps(result, indent=2) if args.json else evaluate.format_result(result))
     return 0
@@ -99,7 +99,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
     record.check_settings(args.episodes, args.width, args.height, args.fps, args.max_steps)
     record.check_out(pathlib.Path(args.out), args.force)
     policy = evaluate.load_policy(args.run_dir, args.checkpoint, args.seed_index,
-                                  tree_free=args.policy == "proposal")
+                                  tree_free=args.policy == "proposal", tree=args.set)
     summary = record.record(policy, args.out, episodes=args.episodes, mode=args.mode,
                             camera=args.camera, width=args.width, height=args.height, fps=args.fps,
                             max_steps=args.max_steps, seed=args.seed, force=args.force,
@@ -173,6 +173,12 @@ def _add_policy_args(p: argparse.ArgumentParser) -> None:
                    help="run: the run's own policy (the tree at depth > 0); proposal: the proposal "
                         "alone, its mean or samples by --mode: no tree and no simulator call beyond "
                         "the environment's own step (a tree-free controller)")
+    p.add_argument("--set", nargs="+", action="extend", metavar="tree.KEY=VALUE",
+                   help="plan with another tree than the run's, on a run of any depth (PPO runs "
+                        "too): e.g. --set tree.depth=2 tree.branching=[32,4] tree.edge_steps=4 "
+                        "tree.beta_init=1. The run's actor is the proposal, its critic the value "
+                        "leaf; beta is tree.beta_init if set here (or the run has none), else the "
+                        "run's. Only tree.* keys")
 
 
 

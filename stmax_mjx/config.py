@@ -342,10 +342,11 @@ def from_run_dict(data: dict[str, Any]) -> Config:
     return from_dict(merge(RUN_BACKFILL, data))
 
 
-def from_dict(data: dict[str, Any]) -> Config:
-    """Build and validate a `Config` from a nested dict (no presets)."""
+def from_dict(data: dict[str, Any], check_memory: bool = True) -> Config:
+    """Build and validate a `Config` from a nested dict (no presets); ``check_memory``: also refuse
+    a tree whose training memory exceeds ``tree.memory_budget_gb`` (`check_tree_memory`)."""
     cfg = _from_dict(Config, data)
-    validate(cfg)
+    validate(cfg, check_memory)
     return cfg
 
 
@@ -383,8 +384,8 @@ def load(
     return from_dict(data)
 
 
-def validate(cfg: Config) -> None:
-    """Impossible values, each reported with its key."""
+def validate(cfg: Config, check_memory: bool = True) -> None:
+    """Impossible values, each reported with its key (``check_memory``: `check_tree_memory` too)."""
     import tasks
 
     if cfg.task not in tasks.names():
@@ -470,7 +471,8 @@ def validate(cfg: Config) -> None:
             raise ConfigError(f"tree.candidate_ent_coef: must be >= 0, got {t.candidate_ent_coef}")
         if t.distill_coef < 0:
             raise ConfigError(f"tree.distill_coef: must be >= 0, got {t.distill_coef}")
-        check_tree_memory(cfg)
+        if check_memory:
+            check_tree_memory(cfg)
 
 
 def tree_memory_bytes(cfg: Config) -> int:
@@ -496,13 +498,15 @@ def tree_memory_bytes(cfg: Config) -> int:
     return (stored + expanding) * cfg.train.num_seeds
 
 
-def check_tree_memory(cfg: Config) -> None:
+def check_tree_memory(cfg: Config, context: str = "") -> None:
+    """Refuse ``cfg`` if `tree_memory_bytes` exceeds ``tree.memory_budget_gb`` (``context``
+    starts the message, e.g. where the sizes come from)."""
     need = tree_memory_bytes(cfg)
     budget = cfg.tree.memory_budget_gb * 2**30
     if need > budget:
         leaves = TreeShape(cfg.tree.shape_branching(), max_width=cfg.tree.max_width).num_leaves
         raise ConfigError(
-            f"tree.memory_budget_gb: the tree needs {need / 2**30:.1f} GiB (stored context "
+            f"tree.memory_budget_gb: {context}the tree needs {need / 2**30:.1f} GiB (stored context "
             f"E={cfg.env.num_envs} x T={cfg.ppo.num_steps} x {leaves} leaves x obs, plus the physics "
             f"data of the widest level, {cfg.train.num_seeds} seed(s), edge steps "
             f"{cfg.tree.edge_steps}) > budget "

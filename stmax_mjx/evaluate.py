@@ -35,7 +35,7 @@ import numpy as np
 
 import tasks
 from stmax_mjx import checkpoint as ckpt
-from stmax_mjx import policies, runtime, train
+from stmax_mjx import config, policies, runtime, train
 from stmax_mjx.config import Config
 from stmax_mjx.ppo import episode_returns
 from stmax_mjx.runs import RunError, load_run_config
@@ -75,6 +75,8 @@ class Policy:
       meta: the checkpoint's metadata.
       tree_free: act with the proposal alone (its mean or samples, no tree, no simulator call
         beyond the environment's own step), whatever the run's depth.
+      tree_overrides: ``tree.*`` settings of a tree at evaluation (``stmax eval --set``), other
+        than the run's; ``cfg`` is then the run's config with them, and ``run_cfg`` the run's own.
     """
 
     cfg: Config
@@ -87,6 +89,8 @@ class Policy:
     seed_index: int
     meta: dict[str, Any]
     tree_free: bool = False
+    tree_overrides: tuple[str, ...] = ()
+    run_cfg: Config | None = None
 
     @property
     def depth(self) -> int:
@@ -142,10 +146,13 @@ class Policy:
         return act
 
     def describe(self) -> dict[str, Any]:
+        run_depth = (self.run_cfg or self.cfg).tree.depth
         return {"task": self.task.name, "run_dir": str(self.run_dir),
                 "checkpoint": str(self.checkpoint), "iteration": self.iteration,
                 "env_steps": self.env_steps, "seed_index": self.seed_index, **self.model.describe(),
-                "depth": self.depth, "tree_free": self.tree_free}
+                "depth": self.depth, "run_depth": run_depth, "tree_free": self.tree_free,
+                "tree_at_eval": list(self.tree_overrides) or None,
+                "task_steps_per_decision": self.model.task_steps_per_decision}
 
 
 def _model(cfg: Config, tree_free: bool = False) -> policies.BasePolicy:
@@ -156,17 +163,75 @@ def _model(cfg: Config, tree_free: bool = False) -> policies.BasePolicy:
     return _COMPILED[key]
 
 
+def eval_config(run_cfg: Config, overrides: list[str] | tuple[str, ...]) -> Config:
+    """The run's config with ``tree.*`` overrides (``["tree.depth=2", "tree.edge_steps=4"]``): the
+    tree a trained run plans with at evaluation. Only ``tree.*`` keys may change (the rest is what
+    the run trained with); every value is checked as `stmax train` checks it, except the training
+    memory (`check_eval_memory` checks evaluation's)."""
+    data = config.parse_set(list(overrides))
+    other = sorted(set(data) - {"tree"})
+    if other:
+        raise EvalError(f"--set {other[0]}: at evaluation only tree.* keys can change (the tree the "
+                        f"trained policy plans with); the run's other settings are what it trained "
+                        f"with")
+    return config.from_dict(config.merge(config.to_dict(run_cfg), data), check_memory=False)
+
+
+def _tree_params(run_params: dict[str, Any], run_cfg: Config, cfg: Config,
+                 overrides: dict[str, Any]) -> dict[str, Any]:
+    """Parameters of ``cfg``'s policy from a run trained with ``run_cfg``: the run's actor is the
+    proposal and its critic the value leaf; beta is ``tree.beta_init`` where the overrides set it
+    or the run has none, else the run's; a learned leaf must be the run's own."""
+    net = {"actor": run_params["actor"], "critic": run_params["critic"]}
+    if cfg.tree.depth == 0:
+        return net
+    if "beta_init" in overrides or "log_beta" not in run_params:
+        net["log_beta"] = jnp.log(jnp.asarray(cfg.tree.beta_init, jnp.float32))
+    else:
+        net["log_beta"] = run_params["log_beta"]
+    if cfg.tree.leaf == "learned":
+        if "leaf" not in run_params:
+            raise EvalError(f"--set tree.leaf=learned: the run has no learned leaf head (it trained "
+                            f"with tree.depth={run_cfg.tree.depth}, tree.leaf={run_cfg.tree.leaf}); "
+                            "use tree.leaf=value, the run's critic")
+        net["leaf"] = run_params["leaf"]
+    return net
+
+
+def check_eval_memory(policy: Policy, episodes: int) -> None:
+    """Refuse a tree at evaluation whose memory with ``episodes`` envs at once exceeds
+    ``tree.memory_budget_gb`` (one line, before anything compiles)."""
+    cfg = policy.cfg
+    if policy.tree_free or cfg.tree.depth == 0:
+        return
+    sized = dataclasses.replace(
+        cfg, env=dataclasses.replace(cfg.env, num_envs=episodes),
+        ppo=dataclasses.replace(cfg.ppo, num_steps=1, num_minibatches=1),
+        train=dataclasses.replace(cfg.train, num_seeds=1))
+    try:
+        config.check_tree_memory(sized, f"at evaluation ({episodes} episode(s) at once) ")
+    except config.ConfigError as e:
+        raise EvalError(f"{e}; or evaluate fewer --episodes") from None
+
+
 def load_policy(run_dir: pathlib.Path | str, checkpoint: int | None = None,
-                seed_index: int = 0, tree_free: bool = False) -> Policy:
+                seed_index: int = 0, tree_free: bool = False,
+                tree: list[str] | tuple[str, ...] | None = None) -> Policy:
     """The policy of ``seed_index`` in the checkpoint of iteration ``checkpoint`` (default: the
-    newest); ``tree_free``: its proposal alone (`Policy.tree_free`)."""
+    newest); ``tree_free``: its proposal alone (`Policy.tree_free`); ``tree``: ``tree.*`` settings
+    of a tree at evaluation (`eval_config`), on a run of any depth."""
     runtime.setup()  # before anything is lowered (see stmax_mjx/runtime.py)
     run_dir = pathlib.Path(run_dir)
     if not run_dir.exists():
         raise EvalError(f"run directory {run_dir} does not exist")
     if not run_dir.is_dir():
         raise EvalError(f"{run_dir} is not a directory")
-    cfg = load_run_config(run_dir)
+    run_cfg = cfg = load_run_config(run_dir)
+    tree = tuple(tree or ())
+    if tree and tree_free:
+        raise EvalError("--policy proposal acts without a tree: it takes no --set tree.* settings")
+    if tree:
+        cfg = eval_config(run_cfg, tree)  # before loading anything
     path = ckpt.find(run_dir / "checkpoints", checkpoint)
     meta = ckpt.read_meta(path)
     if meta.get("task") != cfg.task:
@@ -176,14 +241,17 @@ def load_policy(run_dir: pathlib.Path | str, checkpoint: int | None = None,
     n = cfg.train.num_seeds
     if not 0 <= seed_index < n:
         raise EvalError(f"--seed-index {seed_index}: the run has {n} seed(s) (0..{n - 1})")
-    key = (cfg, "template")
+    key = (run_cfg, "template")
     if key not in _COMPILED:
-        _COMPILED[key] = train.template(cfg)
+        _COMPILED[key] = train.template(run_cfg)
     ts, meta = ckpt.load(path, _COMPILED[key], expect={"task": cfg.task, "num_seeds": n})
     one = jax.tree.map(lambda x: x[seed_index], {"net": ts.params, "obs_stats": ts.obs_stats})
+    if tree:
+        one["net"] = _tree_params(one["net"], run_cfg, cfg, config.parse_set(list(tree))["tree"])
     return Policy(cfg=cfg, task=tasks.load(cfg.task), params=one, run_dir=run_dir, checkpoint=path,
                   iteration=int(meta["iteration"]), env_steps=meta.get("env_steps"),
-                  seed_index=seed_index, meta=meta, tree_free=tree_free)
+                  seed_index=seed_index, meta=meta, tree_free=tree_free, tree_overrides=tree,
+                  run_cfg=run_cfg)
 
 
 def export_policy(policy: Policy, out: pathlib.Path | str, force: bool = False) -> pathlib.Path:
@@ -291,6 +359,7 @@ def evaluate_mjx(policy: Policy, episodes: int = 16, mode: str = "mean", seed: i
                  ) -> dict[str, Any]:
     """Full-length episodes on MJX, all at once (one jit, vmapped over episodes)."""
     check_episodes(episodes)
+    check_eval_memory(policy, episodes)
     ran, note = policy.resolve_mode(mode)
     fn = rollout_fn(policy, ran, policy.task.episode_length, collect=False)
     t0 = time.perf_counter()
@@ -333,6 +402,7 @@ def evaluate_dm_control(policy: Policy, episodes: int = 2, mode: str = "mean", s
     from dm_control.rl import control
 
     check_episodes(episodes)
+    check_eval_memory(policy, 1)
     ran, note = policy.resolve_mode(mode)
     act = dm_control_act_fn(policy, ran)
     env = policy.task.dm_control_env(seed)
@@ -382,6 +452,9 @@ def evaluate(policy: Policy, episodes: int = 16, mode: str = "mean", seed: int =
 def format_result(r: dict[str, Any]) -> str:
     """Human-readable lines of an `evaluate` result."""
     alone = ", the proposal alone (tree-free)" if r.get("tree_free") and r["depth"] else ""
+    if r.get("tree_at_eval"):
+        alone = (f" (tree at evaluation: {' '.join(r['tree_at_eval'])}; the run trained at depth "
+                 f"{r['run_depth']})")
     lines = [f"{r['task']} depth={r['depth']}{alone} checkpoint {r['iteration']} "
              f"({r['env_steps']} env steps) seed {r['seed_index']}, backend {r['backend']}, "
              f"mode {r['mode']}, {r['episodes']} episode(s) of up to {r['episode_length']} steps"]
@@ -392,12 +465,17 @@ def format_result(r: dict[str, Any]) -> str:
     lines.append(f"return {r['return_mean']:.2f} +- {r['return_std']:.2f} "
                  f"(min {r['return_min']:.2f}, max {r['return_max']:.2f})")
     lines.append("episodes: " + " ".join(f"{x:.2f}" for x in r["returns"]))
+    if "task_steps_per_decision" in r:
+        lines.append(f"task steps per decision: {r['task_steps_per_decision']}")
     for k, v in (r.get("policy_stats") or {}).items():
+        if k == "task_steps":
+            continue
         lines.append(f"{k}: {v:.4g}")
     lines.append(f"({r['wall_time_s']:.1f} s)")
     return "\n".join(lines)
 
 
 __all__ = ["BACKENDS", "MODES", "EvalError", "Policy", "evaluate",
-           "evaluate_dm_control", "evaluate_mjx", "export_policy", "format_result", "load_policy",
+           "check_eval_memory", "eval_config", "evaluate_dm_control", "evaluate_mjx", "export_policy",
+           "format_result", "load_policy",
            "rollout_fn"]

@@ -40,7 +40,14 @@ from typing import Any
 import jax
 import numpy as np
 
-from stmax_mjx.evaluate import EvalError, Policy, check_episodes, episode_keys, rollout_fn
+from stmax_mjx.evaluate import (
+    EvalError,
+    Policy,
+    check_episodes,
+    check_eval_memory,
+    episode_keys,
+    rollout_fn,
+)
 from stmax_mjx.runtime import DEFAULT_GL
 
 MAX_FPS = 60
@@ -218,12 +225,13 @@ def record(policy: Policy, out: pathlib.Path | str, *, episodes: int = 1, mode: 
       the executed action being the weighted mean).
 
     Returns the summary (also ``summary.json``); for SoftTreeMax it has ``policy_stats``: the mean
-    candidate entropy, tree edges and physics steps per decision.
+    candidate entropy, task steps and physics steps per decision.
     """
     import imageio.v2 as imageio
 
     out = pathlib.Path(out)
     check_settings(episodes, width, height, fps, max_steps)
+    check_eval_memory(policy, episodes)
     ran, note = policy.resolve_mode(mode)
     task = policy.task
     steps = min(max_steps or task.episode_length, task.episode_length)

@@ -239,6 +239,19 @@ BAD = {
     "record bad camera": (["record", "{run}", "--out", "{tmp}/r", "--camera", "7", *REC_ARGS],
                           "--camera 7"),
     "record missing run": (["record", "{tmp}/nope", "--out", "{tmp}/r"], "does not exist"),
+    "eval tree: another key": (["eval", "{run}", "--set", "task=walker-walk"], "only tree.* keys"),
+    "eval tree: beta 0": (["eval", "{run}", "--set", "tree.depth=1", "tree.beta_init=0"],
+                          "tree.beta_init: must be > 0"),
+    "eval tree: edge steps 0": (["eval", "{run}", "--set", "tree.depth=1", "tree.edge_steps=0"],
+                                "tree.edge_steps: must be > 0"),
+    "eval tree: learned leaf": (["eval", "{run}", "--set", "tree.depth=1", "tree.leaf=learned"],
+                                "no learned leaf head"),
+    "eval tree: proposal": (["eval", "{run}", "--policy", "proposal", "--set", "tree.depth=1"],
+                            "takes no --set"),
+    "eval tree: memory": (["eval", "{run}", "--episodes", "512", "--set", "tree.depth=3",
+                           "tree.branching=[256,64,64]"], "at evaluation (512 episode(s) at once)"),
+    "record tree: memory": (["record", "{run}", "--out", "{tmp}/r", "--episodes", "512", "--set",
+                             "tree.depth=3", "tree.branching=[256,64,64]"], "at evaluation"),
     "plot without evaluations": (["plot", "{run}", "--out", "{tmp}/p.png"], "no evaluations"),
     "plot unwritable out": (["plot", "{tmp}/evals", "--out", "{tmp}/file/p.png"], "does not exist"),
     "plot not a recording": (["plot", "--recording", "{tmp}/nope"], "not a recording"),
@@ -330,19 +343,52 @@ def test_softtreemax_policy_records_candidates(recorded):
     assert summary["tree"]["edges"] == 4 and summary["depth"] == 1
 
 
+def test_tree_at_evaluation_takes_the_runs_parameters(run, tree_run):
+    """``--set tree.*`` at evaluation: on a tree run with its own shape it is the run's policy
+    (its learned beta included), beta_init overrides beta, and on a depth-0 run the actor is the
+    proposal and the critic the leaf (the same arrays)."""
+    import jax
+
+    same = evaluate.load_policy(tree_run, tree=["tree.depth=1"])
+    own = evaluate.load_policy(tree_run)
+    assert same.cfg == own.cfg and same.depth == 1
+    for a, b in zip(jax.tree.leaves(same.params), jax.tree.leaves(own.params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    hot = evaluate.load_policy(tree_run, tree=["tree.beta_init=0.5"])
+    np.testing.assert_allclose(np.exp(hot.params["net"]["log_beta"]), 0.5, rtol=1e-6)
+    ppo = evaluate.load_policy(run)
+    tree = evaluate.load_policy(run, tree=["tree.depth=1", "tree.branching=[3]", "tree.edge_steps=2"])
+    assert tree.run_cfg.tree.depth == 0 and tree.depth == 1 and tree.needs_state
+    assert set(tree.params["net"]) == {"actor", "critic", "log_beta"}
+    for part in ("actor", "critic"):
+        for a, b in zip(jax.tree.leaves(tree.params["net"][part]),
+                        jax.tree.leaves(ppo.params["net"][part]), strict=True):
+            np.testing.assert_array_equal(a, b)
+    assert float(tree.params["net"]["log_beta"]) == 0.0  # tree.beta_init's default, 1
+    d = tree.describe()
+    assert d["tree_at_eval"] == ["tree.depth=1", "tree.branching=[3]", "tree.edge_steps=2"]
+    assert d["run_depth"] == 0 and d["task_steps_per_decision"] == 3 * 2 + 1
+
+
 def test_softtreemax_policy_evaluates_on_mjx_and_dm_control(tree_run, capsys):
     """In dm-control the tree is expanded from the mirrored MJX state at every step."""
     import tasks
 
     task, K = tasks.load("pendulum-swingup"), 4
+    first = None
     for backend in ("mjx", "dm_control"):
         argv = ["eval", str(tree_run), "--episodes", "1", "--backend", backend, "--json"]
         assert cli.main(argv) == 0
         r = json.loads(capsys.readouterr().out)
+        first = first or r
         assert r["lengths"] == [task.episode_length] and np.isfinite(r["return_mean"])
         assert ("tree_expansion" in r) == (backend == "dm_control")  # the output says where it ran
         assert r["policy_stats"]["physics_steps"] == 5 * task.n_substeps
         assert 0 <= r["policy_stats"]["entropy"] <= np.log(K) + 1e-5
+    # the run's own shape given at evaluation is the run's policy: the same episodes
+    assert cli.main(["eval", str(tree_run), "--episodes", "1", "--json", "--set", "tree.depth=1"]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["returns"] == first["returns"] and again["task_steps_per_decision"] == K + 1
 
 
 # -- recordings and evaluations against dm-control ----------------------------------------------------
