@@ -49,16 +49,19 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 from _common import Precompiler  # noqa: E402
 
-from stmax_mjx import checkpoint, config, train, variance  # noqa: E402
+from stmax_mjx import checkpoint, config, runs, train, variance  # noqa: E402
 from stmax_mjx.tree import TreeShape  # noqa: E402
 
 
 def curve(run_dir: pathlib.Path, mode: str = "mean") -> dict[str, list[float]]:
-    """Evaluation curve of a run: env steps, wall time, mean and std over seeds of the per-seed means."""
+    """Evaluation curve of a run: env steps, task steps (env steps plus the tree's), wall time, mean
+    and std over seeds of the per-seed means."""
+    cfg = train.load_run_config(run_dir)
     rows = [r for r in train.read_metrics(run_dir) if r["kind"] == "eval" and r["mode"] == mode]
     per_seed = np.array([r["per_seed_mean"] for r in rows]) if rows else np.zeros((0, 0))
     return {
         "env_steps": [r["env_steps"] for r in rows],
+        "task_steps": [runs.task_steps(r, cfg) for r in rows],
         "time": [r["time"] for r in rows],
         "mean": per_seed.mean(1).tolist() if rows else [],
         "std": per_seed.std(1).tolist() if rows else [],
@@ -72,11 +75,17 @@ def last_train(run_dir: pathlib.Path, key: str) -> float | None:
     return float(rows[-1][key]) if rows else None
 
 
-def at_budget(c: dict[str, list[float]], steps: int) -> tuple[float, float] | None:
-    """(mean, std) of the last evaluation at or before ``steps`` env steps; None where the run
-    has no evaluation that early or ended before ``steps``."""
-    idx = [i for i, s in enumerate(c["env_steps"]) if s <= steps]
-    if not idx or c["env_steps"][-1] < steps:
+# The three views of a budget: env steps (decisions), task steps (compute) and wall-clock seconds.
+VIEWS = {"env_steps": "env steps", "task_steps": "task steps", "time": "s"}
+
+
+def at_budget(c: dict[str, list[float]], budget: float, axis: str = "env_steps"
+              ) -> tuple[float, float] | None:
+    """(mean, std) of the last evaluation at or before ``budget`` on ``axis`` (`VIEWS`); None
+    where the run has no evaluation that early or ended before ``budget``."""
+    xs = c.get(axis) or []
+    idx = [i for i, s in enumerate(xs) if s <= budget]
+    if not idx or xs[-1] < budget:
         return None
     return c["mean"][idx[-1]], c["std"][idx[-1]]
 
@@ -160,7 +169,8 @@ def partial_summary(run_dir: pathlib.Path, cfg: config.Config) -> dict:
     }
 
 
-def result(run_dir: pathlib.Path, budgets: list[int]) -> dict:
+def result(run_dir: pathlib.Path, budgets: dict[str, list[float]]) -> dict:
+    """A run's row of the table; ``budgets``: ``{axis: [budget, ...]}`` over `VIEWS`."""
     cfg = train.load_run_config(run_dir)
     path = run_dir / "summary.json"
     summary = json.loads(path.read_text()) if path.is_file() else partial_summary(run_dir, cfg)
@@ -176,7 +186,8 @@ def result(run_dir: pathlib.Path, budgets: list[int]) -> dict:
             "distill_loss": last_train(run_dir, "distill_loss"),
             "summary": summary, "curve": c, "curve_sample": curve(run_dir, "sample"),
             "curve_proposal": curve(run_dir, "proposal"),
-            "budgets": {str(b): at_budget(c, b) for b in budgets}}
+            "budgets": {f"{axis}:{b:g}": at_budget(c, b, axis)
+                        for axis, values in budgets.items() for b in values}}
 
 
 def plots(results: list[dict], out: pathlib.Path) -> list[pathlib.Path]:
@@ -218,6 +229,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--steps", type=int, help="env steps per seed (default: the task's config)")
     p.add_argument("--budgets", default="", help="comma-separated env-step budgets for the table")
+    p.add_argument("--task-budgets", default="",
+                   help="comma-separated task-step budgets (env steps plus the tree's: equal compute)")
+    p.add_argument("--time-budgets", default="", help="comma-separated wall-clock budgets (seconds)")
     p.add_argument("--preset", default="gpu", choices=["cpu", "gpu", "none"])
     p.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE")
     p.add_argument("--out", default="benchmarks/results/learning")
@@ -251,7 +265,9 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({"compile_s": train.Trainer.for_config(cfg).compile()}))
         return 0
     out = pathlib.Path(args.out)
-    budgets = [int(float(b)) for b in args.budgets.split(",") if b]
+    budgets = {axis: [float(b) for b in text.split(",") if b]
+               for axis, text in (("env_steps", args.budgets), ("task_steps", args.task_budgets),
+                                  ("time", args.time_budgets))}
     if args.report:
         if not out.is_dir():
             p.error(f"--out {out} does not exist")
@@ -326,9 +342,14 @@ def precompiler(cfgs: list[config.Config], args: argparse.Namespace) -> Precompi
     return Precompiler(commands, args.precompile)
 
 
-def print_table(results: list[dict], budgets: list[int]) -> None:
-    head = ["task", "depth", "variant", "distill", "seeds", "env steps", "final return",
-            *[f"@{b / 1e6:g}M" for b in budgets], "final sample", "final proposal (tree-free)",
+def _budget_title(axis: str, b: float) -> str:
+    return f"@{b:g} s" if axis == "time" else f"@{b / 1e6:g}M {VIEWS[axis]}"
+
+
+def print_table(results: list[dict], budgets: dict[str, list[float]]) -> None:
+    cols = [(axis, b) for axis, values in (budgets or {}).items() for b in values]
+    head = ["task", "depth", "variant", "distill", "seeds", "env steps", "task steps", "final return",
+            *[_budget_title(a, b) for a, b in cols], "final sample", "final proposal (tree-free)",
             "task steps / decision", "steps/s", "wall s",
             "compile s", "peak MiB", "device"]
     print("| " + " | ".join(head) + " |")
@@ -338,10 +359,11 @@ def print_table(results: list[dict], budgets: list[int]) -> None:
         final = f"{c['mean'][-1]:.1f} ± {c['std'][-1]:.1f}" if c["mean"] else "-"
         steps = (f"{s['env_steps_per_seed']:.3g}" + ("" if s.get("complete", True) else " (partial)")
                  + (" (resumed)" if r.get("resumed_from") else ""))
+        task = c["task_steps"][-1] if c.get("task_steps") else None
         cells = [r["task"], str(r["depth"]), r["variant"] or "-", f"{r.get('distill_coef') or 0:g}",
-                 str(r["seeds"]), steps, final]
-        for b in budgets:
-            v = r["budgets"][str(b)]
+                 str(r["seeds"]), steps, f"{task:.3g}" if task else "-", final]
+        for a, b in cols:
+            v = r["budgets"].get(f"{a}:{b:g}")
             cells.append(f"{v[0]:.1f} ± {v[1]:.1f}" if v else "-")
         alone = (r.get("curve_proposal") or {}) if r["depth"] else c  # depth 0: the proposal is the policy
         for cv in (r.get("curve_sample") or {}, alone):

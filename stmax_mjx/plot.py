@@ -22,9 +22,19 @@ from typing import Any
 import numpy as np
 
 from stmax_mjx.evaluate import EvalError
-from stmax_mjx.runs import load_run_config, read_metrics
+from stmax_mjx.runs import load_run_config, read_metrics, task_steps
 
-X_AXES = ("steps", "time")
+# x axes: env steps (decisions), task steps (env steps plus the tree's: compute), wall-clock
+X_AXES = ("steps", "task_steps", "time")
+X_LABELS = {"steps": "env steps per seed", "task_steps": "task steps per seed (env steps + tree)",
+            "time": "wall-clock time (s)"}
+
+
+def _x(rows: list[dict[str, Any]], x: str, run_dir: pathlib.Path) -> np.ndarray:
+    if x == "task_steps":
+        cfg = load_run_config(run_dir)
+        return np.array([task_steps(r, cfg) for r in rows], np.float64)
+    return np.array([r["env_steps"] if x == "steps" else r["time"] for r in rows], np.float64)
 PLOT_MODES = ("mean", "sample")
 
 
@@ -57,7 +67,7 @@ def learning_curve(run_dir: pathlib.Path | str, x: str = "steps", mode: str = "m
         raise EvalError(f"{run_dir} has no evaluations of mode {mode} in metrics.jsonl (trained with "
                         "eval.every=0?); `stmax eval` evaluates a checkpoint")
     rows.sort(key=lambda r: r["iteration"])
-    xs = np.array([r["env_steps"] if x == "steps" else r["time"] for r in rows], np.float64)
+    xs = _x(rows, x, run_dir)
     per_seed = [np.asarray(r["per_seed_mean"], np.float64) for r in rows]
     seeds = len(per_seed[0])
     mean = np.array([p.mean() for p in per_seed])
@@ -88,7 +98,7 @@ def variance_curve(run_dir: pathlib.Path | str, x: str = "steps", group: str = "
     # an unbounded interval (None: the resampled signal reached 0) is drawn to 10x the largest value
     finite = np.r_[y, high][np.isfinite(np.r_[y, high])]
     top = 10 * finite.max() if finite.size else 1.0
-    return {"x": np.array([r["env_steps"] if x == "steps" else r["time"] for r in rows], np.float64),
+    return {"x": _x(rows, x, pathlib.Path(run_dir)),
             "y": y, "low": np.array([num(r[f"{group}/{figure}_ci"][0]) for r in rows]),
             "high": np.where(np.isnan(high), top, high)}
 
@@ -134,7 +144,8 @@ def _save(fig: Any, out: pathlib.Path) -> None:
 
 def plot_runs(run_dirs: Sequence[pathlib.Path | str], out: pathlib.Path | str, x: str = "steps",
               mode: str = "mean", title: str = "learning curves") -> pathlib.Path:
-    """Learning curves of ``run_dirs`` (eval return vs env steps or wall-clock time) into ``out``."""
+    """Learning curves of ``run_dirs`` (eval return vs env steps, task steps or wall-clock time)
+    into ``out``."""
     if x not in X_AXES:
         raise EvalError(f"--x {x!r}: expected one of {', '.join(X_AXES)}")
     if mode not in PLOT_MODES:
@@ -160,12 +171,12 @@ def plot_runs(run_dirs: Sequence[pathlib.Path | str], out: pathlib.Path | str, x
             vax.fill_between(v["x"], v["low"], v["high"], color=line.get_color(), alpha=0.2, lw=0)
     if vax is not None:
         vax.set_yscale("log")
-        vax.set_xlabel(ax.get_xlabel() or ("env steps per seed" if x == "steps" else "wall-clock time (s)"))
+        vax.set_xlabel(X_LABELS[x])
         vax.set_ylabel("normalised PG variance, proposal (tr Cov / |E g|^2)")
         vax.set_title("policy-gradient variance (95% bootstrap band)")
         vax.grid(alpha=0.3)
         vax.legend(fontsize=8)
-    ax.set_xlabel("env steps per seed" if x == "steps" else "wall-clock time (s)")
+    ax.set_xlabel(X_LABELS[x])
     what = {"mean": "deterministic policy", "sample": "stochastic policy", "proposal": "proposal alone"}
     ax.set_ylabel(f"eval return ({what.get(mode, mode)})")
     ax.set_title(title)

@@ -39,13 +39,11 @@ def default_preset() -> str:
 
 def compile_key(cfg: config.Config) -> config.Config:
     """``cfg`` with the keys that only the host loop reads (seed, evaluation and checkpoint
-    cadence, and the run length where no schedule depends on it) set to their defaults: configs
-    with the same key share one `Trainer` and its compiled functions. The seed is an argument of
-    the compiled functions (`seed_keys`, `eval_keys` take it from the run's own config)."""
+    cadence, the run length) set to their defaults: configs with the same key share one `Trainer`
+    and its compiled functions. The seed is an argument of the compiled functions (`seed_keys`,
+    `eval_keys` take it from the run's own config)."""
     host = dataclasses.replace(cfg.train, seed=0, checkpoint_every=1, keep_checkpoints=1,
-                               variance_every=0, devices=sharding.resolve(cfg))
-    if cfg.ppo.lr_schedule == "constant":
-        host = dataclasses.replace(host, total_env_steps=1)
+                               variance_every=0, devices=sharding.resolve(cfg), total_env_steps=1)
     return dataclasses.replace(cfg, train=host, eval=dataclasses.replace(cfg.eval, every=0))
 
 
@@ -79,6 +77,25 @@ def read_metrics(run_dir: pathlib.Path | str) -> list[dict[str, Any]]:
     if not path.is_file():
         return []
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def task_steps_per_env_step(cfg: config.Config) -> int:
+    """Task steps one env step of training costs: 1 at depth 0; a tree's expansion, edges x edge
+    steps (the executed step is the chosen child's, already stepped in the tree)."""
+    from stmax_mjx.tree import TreeShape
+
+    t = cfg.tree
+    if not t.depth:
+        return 1
+    return TreeShape(t.shape_branching(), max_width=t.max_width, edge_steps=t.edge_steps).task_steps
+
+
+def task_steps(row: dict[str, Any], cfg: config.Config) -> int:
+    """A metrics row's ``task_steps`` (env steps plus the tree's, per seed); rows of runs that
+    predate the field get ``env_steps x task_steps_per_env_step(cfg)``."""
+    if "task_steps" in row:
+        return int(row["task_steps"])
+    return int(row["env_steps"]) * task_steps_per_env_step(cfg)
 
 
 def load_run_config(run_dir: pathlib.Path | str) -> config.Config:

@@ -190,11 +190,13 @@ def enable_compile_cache(path: pathlib.Path | str) -> None:
 
 
 def eval_record(returns: np.ndarray, mode: str, iteration: int, env_steps: int,
-                elapsed: float) -> dict[str, Any]:
-    """Mean and spread of returns (seeds, envs) over envs and seeds."""
+                elapsed: float, task_steps: int | None = None) -> dict[str, Any]:
+    """Mean and spread of returns (seeds, envs) over envs and seeds; ``task_steps``: the training
+    task steps per seed up to ``iteration`` (`train`'s ``task_steps``)."""
     per_seed = returns.mean(axis=1)
+    steps = {} if task_steps is None else {"task_steps": task_steps}
     return {
-        "kind": "eval", "iteration": iteration, "env_steps": env_steps, "time": elapsed,
+        "kind": "eval", "iteration": iteration, "env_steps": env_steps, **steps, "time": elapsed,
         "mode": mode,
         "return_mean": float(returns.mean()), "return_std": float(returns.std()),
         "return_min": float(returns.min()), "return_max": float(returns.max()),
@@ -230,6 +232,7 @@ class IterationCall:
       state: the training state after the call (all seeds; on the trainer's devices).
       iteration: the call's last iteration (1-based; ``train.iterations_per_call`` per call).
       env_steps: env steps per seed up to it.
+      task_steps: task steps per seed up to it (env steps plus the tree's).
       elapsed: seconds of training so far (a resumed run counts its earlier time).
       records: the records this call logged so far (its train rows, then its eval rows).
     """
@@ -238,12 +241,13 @@ class IterationCall:
     state: TrainState
     iteration: int
     env_steps: int
+    task_steps: int
     elapsed: float
     records: tuple[dict[str, Any], ...]
 
 
 # ``hook(call) -> records or None``; each record a JSON-ready dict with ``kind`` (its ``iteration``,
-# ``env_steps`` and ``time`` are filled in from the call where it has none).
+# ``env_steps``, ``task_steps`` and ``time`` are filled in from the call where it has none).
 Hook = Callable[[IterationCall], Iterable[dict[str, Any]] | None]
 
 
@@ -251,7 +255,7 @@ def _hook_record(r: dict[str, Any], call: IterationCall) -> dict[str, Any]:
     if "kind" not in r:
         raise RunError(f"a training hook returned a record without 'kind': {sorted(r)}")
     return {"kind": r["kind"], "iteration": call.iteration, "env_steps": call.env_steps,
-            "time": call.elapsed, **r}
+            "task_steps": call.task_steps, "time": call.elapsed, **r}
 
 
 def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
@@ -300,6 +304,10 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
                        f"train.iterations_per_call = {k}")
     end = n_iter if stop_after is None else min(n_iter, start + -(-stop_after // k) * k)
     steps_per_iter = cfg.batch_size
+    # Task steps per env step of training: 1 at depth 0; a tree's expansion (edges x edge steps;
+    # the executed step is its chosen child's). Logged as ``task_steps`` beside ``env_steps``: the
+    # compute of a run, in task steps per seed (evaluation's steps are not counted).
+    task_steps_per_env_step = trainer.ppo.policy.training_task_steps_per_decision
     bar = _progress(progress, n_iter * steps_per_iter, start * steps_per_iter, cfg.task)
     last_eval: float | None = None
     compile_time = None
@@ -327,6 +335,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
             metrics = _mean_over_seeds(m)
             i = it - k + 1 + j
             record = {"kind": "train", "iteration": i, "env_steps": i * steps_per_iter,
+                      "task_steps": i * steps_per_iter * task_steps_per_env_step,
                       "time": prior_time + now - t0 - dt * (k - 1 - j) / k,  # spread over the call
                       "sps": k * steps_per_iter * cfg.train.num_seeds / dt, **metrics}
             log.write(record)
@@ -358,11 +367,13 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
         if do_eval:
             returns = trainer.evaluate(ts, eval_keys(cfg, it))
             for mode, r in returns.items():
-                records.append(eval_record(r, mode, it, env_steps, elapsed))
+                records.append(eval_record(r, mode, it, env_steps, elapsed,
+                                           env_steps * task_steps_per_env_step))
                 log.write(records[-1])
             last_eval = float(returns["mean"].mean())
         if hooks:
-            call = IterationCall(cfg, ts, it, env_steps, elapsed, tuple(records))
+            call = IterationCall(cfg, ts, it, env_steps, env_steps * task_steps_per_env_step, elapsed,
+                                 tuple(records))
             for hook in hooks:
                 for r in hook(call) or ():
                     log.write(_hook_record(r, call))
@@ -377,6 +388,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
     done_iters = end - start
     summary = {
         "task": cfg.task, "iterations": end, "env_steps_per_seed": end * steps_per_iter,
+        "task_steps_per_seed": end * steps_per_iter * task_steps_per_env_step,
         "num_seeds": cfg.train.num_seeds, "wall_time_s": wall,
         # the first call's seconds from the end of init to its metrics: it waits for the rest of
         # the background compile, which may have ended during init; `compile_s` gives each compile

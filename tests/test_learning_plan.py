@@ -100,3 +100,32 @@ def test_main_checks_every_run_directory_before_training(tmp_path, capsys):
                        "--preset", "cpu", "--out", str(tmp_path)])
     assert f"{d} holds a run with another config" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.rglob("*")) == before
+
+
+def _eval_rows(d: pathlib.Path, rows: list[tuple[int, float, float, list[float]]], task_steps: bool):
+    lines = []
+    for i, (env, t, _, per_seed) in enumerate(rows, start=1):
+        r = {"kind": "eval", "mode": "mean", "iteration": i, "env_steps": env, "time": t,
+             "per_seed_mean": per_seed}
+        if task_steps:
+            r["task_steps"] = env * 24
+        lines.append(json.dumps(r))
+    (d / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize("logged", [True, False])
+def test_budgets_in_env_steps_task_steps_and_seconds(tmp_path, logged):
+    """A depth-2 [8, 2] run: 24 task steps per env step, logged or (older runs) computed from its
+    config; each view picks the last evaluation within its budget, none where the run ended before."""
+    cfg = config.load("cartpole-balance", overrides=["tree.depth=2", "tree.branching=[8,2]"],
+                      preset="cpu")
+    d = _run_dir(tmp_path, cfg)
+    _eval_rows(d, [(1000, 10.0, 0, [1.0, 3.0]), (2000, 30.0, 0, [5.0, 7.0]),
+                   (3000, 50.0, 0, [9.0, 11.0])], logged)
+    c = learning.curve(d)
+    assert c["task_steps"] == [24_000, 48_000, 72_000]
+    assert learning.at_budget(c, 2500, "env_steps") == (6.0, 1.0)
+    assert learning.at_budget(c, 50_000, "task_steps") == (6.0, 1.0)
+    assert learning.at_budget(c, 10.0, "time") == (2.0, 1.0)
+    assert learning.at_budget(c, 80_000, "task_steps") is None  # the run ended before
+    assert learning.at_budget(c, 500, "env_steps") is None  # no evaluation that early

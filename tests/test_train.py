@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from stmax_mjx import checkpoint, cli, config, train
+from stmax_mjx.tree import TreeShape
 
 TINY = ["env.num_envs=8", "env.reset_pool=16", "ppo.num_steps=8", "ppo.num_epochs=2",
         "ppo.num_minibatches=2", "network.policy_hidden=[16]", "network.value_hidden=[16]",
@@ -43,6 +44,9 @@ def test_run_directory_contents(full_run):
     assert {r["mode"] for r in evals} == {"mean", "sample"}
     assert all(len(r["per_seed_mean"]) == 2 and np.isfinite(r["return_mean"]) for r in evals)
     assert train.load_run_config(full_run) == _cfg()
+    # compute: at depth 0 one task step per env step
+    assert all(r["task_steps"] == r["env_steps"] for r in train.read_metrics(full_run))
+    assert summary["task_steps_per_seed"] == summary["env_steps_per_seed"]
     assert [p.name for p in checkpoint.list_checkpoints(full_run / "checkpoints")] == [
         "ckpt_00000002.msgpack", "ckpt_00000004.msgpack", "ckpt_00000006.msgpack"]
 
@@ -138,6 +142,11 @@ def test_tree_policy_resume_reproduces_uninterrupted_run(tree_compiles, tmp_path
     assert [r["iteration"] for r in _train_rows(out)] == [1, 2, 3, 4]
     assert [(r["iteration"], r["mode"]) for r in train.read_metrics(out) if r["kind"] == "eval"] == [
         (i, m) for i in (2, 4) for m in ("mean", "sample", "proposal")]
+    # compute: each env step of a tree run costs its expansion's task steps (edges, chosen child reused)
+    edges = TreeShape(cfg.tree.shape_branching(), max_width=cfg.tree.max_width).edges
+    assert all(r["task_steps"] == edges * r["env_steps"] for r in train.read_metrics(out))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["task_steps_per_seed"] == edges * summary["env_steps_per_seed"]
     assert_same_run(tmp_path / "full", out)
 
 
