@@ -1,0 +1,217 @@
+"""Look-ahead at evaluation: what a tree buys a trained policy with no change to training.
+
+    python benchmarks/lookahead.py RUN_DIR [RUN_DIR ...] --out FILE.json [--episodes 16]
+    python benchmarks/lookahead.py RUN_DIR ... --out FILE.json --resume   # go on where it stopped
+    python benchmarks/lookahead.py --report FILE.json [--plot FILE.png]  # table / plot of FILE
+
+Each RUN_DIR is a trained run (any depth; PPO runs too). For each run the script evaluates, on MJX
+with full episodes from `stmax eval`'s episode stream, the run's own policy, then the same
+parameters planning with a tree of another shape (`stmax eval RUN --set tree.*`): the run's actor is
+the proposal, its critic the value leaf, and beta is set per row (the run's learned beta is not
+used, so that every run is swept over the same betas). The grid varies one factor at a time around
+a base shape (K = 32 root candidates, depth 1, 4 edge steps, beta 1):
+
+    width      K in 8, 32, 128                     (depth 1, 4 edge steps)
+    edge steps m in 1, 2, 4, 8, 16                 (K = 32, depth 1)
+    depth      [32, 4], [32, 4, 2]                 (4 edge steps)
+    beta       0.01, 0.1, 1, 10, 100               (the base shape; beta near 0: a uniform choice)
+
+``--grid small`` is a 2-row grid for checking the script. Rows with the same shape share one
+compiled rollout (beta is a parameter, not part of the compiled function). Each row records the
+deterministic return (mode ``mean``: the softmax-weighted mean of the candidates; ``--mode``
+changes it) over ``--episodes`` episodes (mean, std, interquartile mean), the task steps one
+decision costs (the tree's edges x edge steps + the executed step; 1 for the policy alone), the
+look-ahead in seconds of control (depth x edge steps x control timestep) and the seconds of the
+evaluation (its first row of a shape includes compiling). The JSON is rewritten after every row,
+so an interrupted sweep keeps what it measured; ``--resume`` skips the rows it already holds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import pathlib
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+from _common import FORCE_HELP, claim_out, header, table, write_json  # noqa: E402
+
+from stmax_mjx import evaluate, runtime  # noqa: E402
+
+
+@dataclasses.dataclass(frozen=True)
+class Shape:
+    """One tree at evaluation (``branching`` empty: the run's own policy)."""
+
+    branching: tuple[int, ...] = ()
+    edge_steps: int = 1
+    beta: float = 1.0
+    factor: str = "run"
+
+    @property
+    def label(self) -> str:
+        if not self.branching:
+            return "run's policy"
+        return f"K={'x'.join(map(str, self.branching))} m={self.edge_steps} beta={self.beta:g}"
+
+    def overrides(self) -> list[str]:
+        """`stmax eval --set` of this shape, beta left out (set as a parameter per row)."""
+        if not self.branching:
+            return []
+        return [f"tree.depth={len(self.branching)}",
+                f"tree.branching=[{','.join(map(str, self.branching))}]",
+                f"tree.edge_steps={self.edge_steps}"]
+
+
+def grid(name: str) -> list[Shape]:
+    base = dict(branching=(32,), edge_steps=4, beta=1.0)
+    if name == "small":
+        return [Shape(), Shape((4,), 2, 1.0, "base")]
+    rows = [Shape(), Shape(**base, factor="base")]
+    rows += [Shape((k,), 4, 1.0, "width") for k in (8, 128)]
+    rows += [Shape((32,), m, 1.0, "edge_steps") for m in (1, 2, 8, 16)]
+    rows += [Shape(b, 4, 1.0, "depth") for b in ((32, 4), (32, 4, 2))]
+    rows += [Shape((32,), 4, b, "beta") for b in (0.01, 0.1, 10.0, 100.0)]
+    return rows
+
+
+def iqm(x: np.ndarray) -> float:
+    """Interquartile mean: the mean of the middle 50% of the sorted values."""
+    x = np.sort(np.asarray(x, np.float64))
+    n = x.size
+    lo, hi = int(np.floor(0.25 * n)), int(np.ceil(0.75 * n))
+    return float(x[lo:hi].mean()) if hi > lo else float(x.mean())
+
+
+def measure(run_dir: pathlib.Path, shape: Shape, episodes: int, mode: str, seed: int,
+            cache: dict) -> dict[str, Any]:
+    key = (str(run_dir), shape.branching, shape.edge_steps)
+    if key not in cache:
+        cache[key] = evaluate.load_policy(run_dir, tree=shape.overrides() or None)
+    policy = cache[key]
+    if shape.branching:
+        net = dict(policy.params["net"], log_beta=jnp.log(jnp.asarray(shape.beta, jnp.float32)))
+        policy = dataclasses.replace(policy, params=dict(policy.params, net=net))
+    evaluate.check_eval_memory(policy, episodes)
+    t0 = time.perf_counter()
+    r = evaluate.evaluate_mjx(policy, episodes, mode, seed)
+    wall = time.perf_counter() - t0
+    dt = policy.control_timestep
+    depth = len(shape.branching)
+    return {"run": str(run_dir), "task": policy.task.name, "run_depth": policy.run_cfg.tree.depth,
+            "factor": shape.factor, "shape": shape.label, "branching": list(shape.branching),
+            "depth": depth, "edge_steps": shape.edge_steps if depth else 0,
+            "beta": shape.beta if depth else None, "mode": r["mode"], "episodes": episodes,
+            "return_mean": r["return_mean"], "return_std": r["return_std"],
+            "return_iqm": iqm(r["returns"]), "returns": r["returns"],
+            "task_steps_per_decision": policy.model.task_steps_per_decision,
+            "lookahead_s": depth * (shape.edge_steps if depth else 0) * dt,
+            "control_timestep": dt, "wall_s": wall, "iteration": policy.iteration,
+            "env_steps": policy.env_steps}
+
+
+COLUMNS = [("task", "task", ""), ("factor", "factor", ""), ("shape", "tree at evaluation", ""),
+           ("task_steps_per_decision", "task steps / decision", "d"),
+           ("lookahead_s", "look-ahead (s)", ".3f"), ("return_mean", "return (mean)", ".1f"),
+           ("return_std", "std", ".1f"), ("return_iqm", "IQM", ".1f"), ("wall_s", "eval s", ".0f")]
+
+
+def plot(payload: dict[str, Any], out: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = payload["rows"]
+    names = sorted({r["task"] for r in rows})
+    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.6), squeeze=False)
+    for ax, name in zip(axes[0], names, strict=True):
+        mine = [r for r in rows if r["task"] == name]
+        for factor, marker in (("run", "*"), ("base", "o"), ("width", "s"), ("edge_steps", "^"),
+                               ("depth", "D"), ("beta", "v")):
+            sel = [r for r in mine if r["factor"] == factor]
+            if sel:
+                ax.errorbar([r["task_steps_per_decision"] for r in sel], [r["return_mean"] for r in sel],
+                            yerr=[r["return_std"] / np.sqrt(r["episodes"]) for r in sel], fmt=marker,
+                            label=factor, capsize=2)
+        ax.set_xscale("log")
+        ax.set_title(name)
+        ax.set_xlabel("task steps per decision")
+        ax.set_ylabel(f"return ({mine[0]['mode']}, mean +- s.e.)")
+    axes[0][-1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run_dirs", nargs="*", type=pathlib.Path, metavar="RUN_DIR")
+    p.add_argument("--out", type=pathlib.Path, help="JSON file of the rows")
+    p.add_argument("--episodes", type=int, default=16)
+    p.add_argument("--mode", default="mean", choices=["mean", "sample", "argmax"])
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes (stmax eval --seed)")
+    p.add_argument("--grid", default="default", choices=["default", "small"])
+    p.add_argument("--resume", action="store_true", help="keep the rows --out holds, measure the rest")
+    p.add_argument("--report", type=pathlib.Path, metavar="FILE", help="table of FILE, nothing run")
+    p.add_argument("--plot", type=pathlib.Path, metavar="FILE.png", help="return against task steps")
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
+    args = p.parse_args(argv)
+    if args.report:
+        import json
+
+        payload = json.loads(args.report.read_text())
+    else:
+        runtime.setup()
+        if not args.run_dirs or args.out is None:
+            p.error("give RUN_DIRs and --out (or --report FILE)")
+        if args.episodes < 1:
+            p.error("--episodes must be >= 1")
+        for d in args.run_dirs:
+            if not (d / "config.yaml").is_file():
+                p.error(f"{d} is not a run directory (no config.yaml)")
+        payload = {**header(argv), "episodes": args.episodes, "mode": args.mode, "rows": []}
+        if args.resume and args.out.exists():
+            import json
+
+            payload["rows"] = json.loads(args.out.read_text())["rows"]
+        else:
+            claim_out(args, "lookahead")
+        done = {(r["run"], r["shape"]) for r in payload["rows"]}
+        cache: dict = {}
+        for run_dir in args.run_dirs:
+            for shape in grid(args.grid):
+                if (str(run_dir), shape.label) in done:
+                    continue
+                try:
+                    row = measure(run_dir, shape, args.episodes, args.mode, args.seed, cache)
+                except evaluate.EvalError as e:
+                    row = {"run": str(run_dir), "shape": shape.label, "error": str(e)}
+                payload["rows"].append(row)
+                write_json(args.out, payload)
+                if "error" not in row:
+                    print(f"{row['task']:<18} {row['shape']:<28} steps/decision "
+                          f"{row['task_steps_per_decision']:>5}  return {row['return_mean']:8.1f}"
+                          f"  ({row['wall_s']:.0f} s)", flush=True)
+            jax.clear_caches()
+    print(table([r for r in payload["rows"] if "error" not in r], COLUMNS))
+    for r in payload["rows"]:
+        if "error" in r:
+            print(f"ERROR {r['run']} {r['shape']}: {r['error']}")
+    if args.plot:
+        plot(payload, args.plot)
+        print(f"wrote {args.plot}")
+    if args.out and not args.report:
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
