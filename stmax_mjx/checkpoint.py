@@ -11,6 +11,8 @@ from __future__ import annotations
 import os
 import pathlib
 import re
+import sys
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -23,7 +25,12 @@ _NAME = re.compile(r"^ckpt_(\d{8})\.msgpack$")
 
 
 class CheckpointError(RuntimeError):
-    """A checkpoint is missing, corrupt, or does not belong to this run."""
+    """A checkpoint is missing, corrupt, or does not belong to this run; ``reason``: why a file is
+    unreadable (where it is)."""
+
+    def __init__(self, message: str, reason: str | None = None):
+        super().__init__(message)
+        self.reason = reason
 
 
 def _to_host(leaf: Any) -> np.ndarray:
@@ -78,6 +85,38 @@ def find(directory: pathlib.Path | str, iteration: int | None = None) -> pathlib
     raise CheckpointError(f"no checkpoint of iteration {iteration} in {directory} (have: {have})")
 
 
+def _stderr_warning(message: str) -> None:
+    print(f"warning: {message}", file=sys.stderr)
+
+
+def find_readable(directory: pathlib.Path | str, iteration: int | None = None,
+                  warn: Callable[[str], None] | None = None) -> pathlib.Path:
+    """`find`, but without ``iteration`` the newest checkpoint that reads (a newer one that is
+    corrupt, e.g. a disk that filled up, is skipped with one ``warn`` line naming it and the one
+    used; default: ``warning: ...`` on stderr). Only when none reads, the newest one's
+    `CheckpointError`. An explicit ``iteration`` is that checkpoint or an error (`load` says
+    whether it reads)."""
+    if iteration is not None:
+        return find(directory, iteration)
+    found = list_checkpoints(directory)
+    if not found:
+        raise CheckpointError(f"no checkpoint in {directory}")
+    bad: list[tuple[pathlib.Path, CheckpointError]] = []
+    for path in reversed(found):
+        try:
+            _read(path)
+        except CheckpointError as e:
+            bad.append((path, e))
+            continue
+        if bad:
+            what = "; ".join(f"{p} ({e.reason or e})" for p, e in bad)
+            (warn or _stderr_warning)(
+                f"checkpoint{'s' if len(bad) > 1 else ''} {what} "
+                f"{'are' if len(bad) > 1 else 'is'} unreadable; using {path}")
+        return path
+    raise bad[0][1]
+
+
 def read_meta(path: pathlib.Path | str) -> dict[str, Any]:
     return _read(path)["meta"]
 
@@ -94,8 +133,9 @@ def _read(path: pathlib.Path | str) -> dict[str, Any]:
         if len(payload["leaves"]) != meta["num_leaves"]:
             raise ValueError("leaf count")
     except Exception as e:  # msgpack raises many types on garbage
+        reason = f"{type(e).__name__}: {e}"
         raise CheckpointError(f"checkpoint {path} is corrupt or not a stmax-mjx checkpoint "
-                              f"({type(e).__name__}: {e})") from None
+                              f"({reason})", reason=reason) from None
     return payload
 
 

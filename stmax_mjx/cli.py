@@ -1,16 +1,18 @@
-"""The ``stmax`` command line."""
+"""stmax: SoftTreeMax policy gradient on MuJoCo MJX (train, evaluate, record, export, plot)."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
+import time
 
 
 def _cmd_tasks(args: argparse.Namespace) -> int:
     import tasks
 
-    rows = [tasks.load(name).describe() for name in tasks.names()]
+    rows = [tasks.describe(name) for name in tasks.names()]  # a static table: no model is built
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
@@ -48,10 +50,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if args.devices is not None:
             overrides.append(f"train.devices={args.devices}")
         preset = runs.default_preset() if args.preset == "auto" else args.preset
-        cfg = config.load(args.task, args.config, overrides, preset)
+        notes: list[str] = []
+        cfg = config.load(args.task, args.config, overrides, preset, notes=notes)
+        for note in notes:  # tree.branching padded to tree.depth
+            print(note, file=sys.stderr)
         stamp = time.strftime("%Y%m%d-%H%M%S")
         out = pathlib.Path(args.out) if args.out else pathlib.Path("runs") / f"{cfg.task}-{stamp}"
     n = sharding.resolve(cfg)
+    rounded = config.rounding_note(cfg)
+    if rounded and not args.resume:
+        print(rounded, file=sys.stderr)
     where = runs.default_preset() + (f" x {n} devices" if n > 1 else "")
     print(f"stmax train {cfg.task}: {cfg.train.num_seeds} seed(s) x {cfg.env.num_envs} envs, "
           f"{cfg.num_iterations} iterations of {cfg.batch_size} env steps, tree depth "
@@ -73,8 +81,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
     evaluate.check_episodes(args.episodes)
     policy = evaluate.load_policy(args.run_dir, args.checkpoint, args.seed_index,
-                                  tree_free=args.policy == "proposal", tree=args.set)
-    result = evaluate.evaluate(policy, args.episodes, args.mode, args.seed, args.backend)
+                                  tree_free=args.policy == "proposal", tree=args.set,
+                                  warn=_warn)
+    with _compiling("the evaluation rollout"):
+        result = evaluate.evaluate(policy, args.episodes, args.mode, args.seed, args.backend)
     print(json.dumps(result, indent=2) if args.json else evaluate.format_result(result))
     return 0
 
@@ -83,7 +93,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
     from stmax_mjx import evaluate, exported
 
     out = exported.check_out(args.out, args.force)  # before loading anything
-    policy = evaluate.load_policy(args.run_dir, args.checkpoint, args.seed_index, tree_free=True)
+    policy = evaluate.load_policy(args.run_dir, args.checkpoint, args.seed_index, tree_free=True,
+                                  warn=_warn)
     path = evaluate.export_policy(policy, out, args.force)
     alone = f", the proposal alone of a depth-{policy.depth} tree run" if policy.depth else ""
     print(f"exported {policy.task.name} (checkpoint {policy.iteration}, {policy.env_steps} env steps, "
@@ -99,11 +110,13 @@ def _cmd_record(args: argparse.Namespace) -> int:
     record.check_settings(args.episodes, args.width, args.height, args.fps, args.max_steps)
     record.check_out(pathlib.Path(args.out), args.force)
     policy = evaluate.load_policy(args.run_dir, args.checkpoint, args.seed_index,
-                                  tree_free=args.policy == "proposal", tree=args.set)
-    summary = record.record(policy, args.out, episodes=args.episodes, mode=args.mode,
-                            camera=args.camera, width=args.width, height=args.height, fps=args.fps,
-                            max_steps=args.max_steps, seed=args.seed, force=args.force,
-                            progress=not args.no_progress)
+                                  tree_free=args.policy == "proposal", tree=args.set,
+                                  warn=_warn)
+    with _compiling("the evaluation rollout"):
+        summary = record.record(policy, args.out, episodes=args.episodes, mode=args.mode,
+                                camera=args.camera, width=args.width, height=args.height,
+                                fps=args.fps, max_steps=args.max_steps, seed=args.seed,
+                                force=args.force, progress=not args.no_progress)
     if summary.get("note"):
         print(f"note: {summary['note']}", file=sys.stderr)
     returns = " ".join(f"{r:.2f}" for r in summary["returns"])
@@ -156,6 +169,21 @@ def _cmd_variance(args: argparse.Namespace) -> int:
         pathlib.Path(args.json).write_text(json.dumps(doc))
         print(f"wrote {args.json}", file=sys.stderr)
     return 0
+
+
+def _warn(message: str) -> None:
+    """One line on stderr (stdout stays the command's output, e.g. --json)."""
+    print(f"warning: {message}", file=sys.stderr)
+
+
+@contextlib.contextmanager
+def _compiling(what: str):
+    """``compiling WHAT...`` on stderr before the block and its seconds after (the block compiles
+    and then runs what it compiled: the seconds are both)."""
+    print(f"compiling {what}...", file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    yield
+    print(f"compiled and ran {what} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
 
 
 def _add_policy_args(p: argparse.ArgumentParser) -> None:
@@ -263,7 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
         "of RUN_DIR, each seed its own, or --task's initial parameters) and report, per parameter "
         "group (proposal, leaf, log_beta, all), the variance of the batch policy gradient (ratio 1, "
         "raw GAE advantages, no value loss or entropy), the squared norm of its mean, their ratio "
-        "(normalised variance) and the mean cosine between batches, with bootstrap 95%% intervals. "
+        "(normalised variance) and the mean cosine between batches, with bootstrap 95% intervals. "
         "A checkpoint of one depth is measured at another with the same proposal (phi is the "
         "proposal at every depth), the run's critic as the value leaf, and beta from the run or "
         "fixed with --set tree.learn_beta=false tree.beta_init=B; tree.branching is cut to each "
@@ -300,6 +328,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     # before anything imports mujoco (MUJOCO_GL) or lowers a task step (see stmax_mjx/runtime.py)
     runtime.setup()
+    if args.func is _cmd_tasks:  # a static table: imports neither JAX nor MuJoCo, builds no model
+        return args.func(args)
     from stmax_mjx.checkpoint import CheckpointError
     from stmax_mjx.config import ConfigError
     from stmax_mjx.exported import ExportError

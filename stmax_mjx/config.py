@@ -131,7 +131,7 @@ class TreeConfig:
     """SoftTreeMax depth d; 0 is plain Gaussian PPO (every other tree key is then unused)."""
     branching: tuple[int, ...] = (8,)
     """Widths [K, b_2, ..., b_d]: K root candidates, each level-l node copied b_l times. A list
-    shorter than depth is padded with its last entry."""
+    shorter than depth is padded with its last entry (and saved padded in a run's config.yaml)."""
     variant: Literal[VARIANTS] = "C"
     """C-SoftTreeMax (logit = scaled mean leaf return) or E- (log mean exp)."""
     behaviour: Literal[BEHAVIOURS] = "proposal"
@@ -170,7 +170,8 @@ class TreeConfig:
     of the widest level during expansion; all seeds) exceeds this many GiB."""
 
     def shape_branching(self) -> tuple[int, ...]:
-        """``branching`` padded/cut to ``depth`` entries."""
+        """``branching`` padded/cut to ``depth`` entries (`load` saves it padded; a run directory
+        written before that may hold a shorter list)."""
         b = tuple(self.branching)
         if len(b) < self.depth:
             b = b + (b[-1],) * (self.depth - len(b))
@@ -315,7 +316,7 @@ def read_yaml(path: pathlib.Path | str) -> dict[str, Any]:
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+        raise ConfigError(f"{path}: not valid YAML: {yaml_error_line(e)}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
     return data
@@ -330,6 +331,19 @@ def _split_presets(data: dict[str, Any], source: str) -> tuple[dict[str, Any], d
 
 
 # A run's config.yaml holds every key of the code that wrote it. A key added later whose default is
+def yaml_error_line(e: yaml.YAMLError) -> str:
+    """PyYAML's multi-line message as one line: ``line L, column C: what (while ...)``."""
+    mark = getattr(e, "problem_mark", None)
+    problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+    where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+    context = getattr(e, "context", None)
+    ctx_mark = getattr(e, "context_mark", None)
+    if context:
+        at = f" at line {ctx_mark.line + 1}, column {ctx_mark.column + 1}" if ctx_mark is not None else ""
+        problem += f" ({context}{at})"
+    return where + problem
+
+
 # not what that code did is read, where the file lacks it, as the value the run trained with.
 RUN_BACKFILL: dict[str, dict[str, Any]] = {
     "tree": {"distill_coef": 0.0},  # distillation did not exist: the runs trained without it
@@ -357,7 +371,9 @@ def load(
     preset: str | None = None,
     config_dir: pathlib.Path = CONFIG_DIR,
 ) -> Config:
-    """Resolve a run's config (see the module docstring for the order of the layers)."""
+    """Resolve a run's config (see the module docstring for the order of the layers). A
+    ``tree.branching`` shorter than ``tree.depth`` is padded with its last entry (``notes``, a
+    list, gets a line saying so)."""
     layers: list[tuple[str, dict[str, Any]]] = []
     defaults = config_dir / "defaults.yaml"
     if defaults.is_file():
@@ -381,7 +397,28 @@ def load(
         data = merge(data, presets.get(preset, {}))
     if overrides:
         data = merge(data, parse_set(overrides))
-    return from_dict(data)
+    cfg = from_dict(data)
+    t = cfg.tree
+    if 0 < len(t.branching) < t.depth:  # saved padded: the run directory states the shape it trains
+        padded = t.shape_branching()
+        if notes is not None:
+            notes.append(f"tree.branching {list(t.branching)} padded to {list(padded)} for "
+                         f"tree.depth={t.depth}")
+        cfg = dataclasses.replace(cfg, tree=dataclasses.replace(t, branching=padded))
+    return cfg
+
+
+def rounding_note(cfg: Config) -> str | None:
+    """What ``train.total_env_steps`` is rounded up to, and why; None where it is not rounded."""
+    per_call = cfg.batch_size * cfg.train.iterations_per_call
+    total = cfg.num_iterations * cfg.batch_size
+    if total == cfg.train.total_env_steps:
+        return None
+    k = cfg.train.iterations_per_call
+    calls = f" x train.iterations_per_call {k} = {per_call}" if k > 1 else ""
+    return (f"train.total_env_steps {cfg.train.total_env_steps} -> {total}: whole iterations of "
+            f"env.num_envs {cfg.env.num_envs} x ppo.num_steps {cfg.ppo.num_steps} = "
+            f"{cfg.batch_size} env steps{calls}")
 
 
 def validate(cfg: Config, check_memory: bool = True) -> None:
@@ -395,6 +432,7 @@ def validate(cfg: Config, check_memory: bool = True) -> None:
         "ppo.num_steps": cfg.ppo.num_steps,
         "ppo.num_epochs": cfg.ppo.num_epochs,
         "ppo.num_minibatches": cfg.ppo.num_minibatches,
+    notes: list[str] | None = None,
         "train.total_env_steps": cfg.train.total_env_steps,
         "train.num_seeds": cfg.train.num_seeds,
         "train.checkpoint_every": cfg.train.checkpoint_every,

@@ -174,7 +174,15 @@ def eval_config(run_cfg: Config, overrides: list[str] | tuple[str, ...]) -> Conf
         raise EvalError(f"--set {other[0]}: at evaluation only tree.* keys can change (the tree the "
                         f"trained policy plans with); the run's other settings are what it trained "
                         f"with")
-    return config.from_dict(config.merge(config.to_dict(run_cfg), data), check_memory=False)
+    run = config.to_dict(run_cfg)
+    tree = data.get("tree")
+    if isinstance(tree, dict) and "depth" in tree and "branching" not in tree:
+        # a run's config.yaml holds one width per level of its own depth: a shallower tree keeps
+        # the first widths, as a run trained at that depth would
+        depth = tree["depth"] if isinstance(tree["depth"], int) else None
+        if depth and len(run["tree"]["branching"]) > depth:
+            run["tree"]["branching"] = run["tree"]["branching"][:depth]
+    return config.from_dict(config.merge(run, data), check_memory=False)
 
 
 def _tree_params(run_params: dict[str, Any], run_cfg: Config, cfg: Config,
@@ -216,9 +224,11 @@ def check_eval_memory(policy: Policy, episodes: int) -> None:
 
 def load_policy(run_dir: pathlib.Path | str, checkpoint: int | None = None,
                 seed_index: int = 0, tree_free: bool = False,
-                tree: list[str] | tuple[str, ...] | None = None) -> Policy:
+                tree: list[str] | tuple[str, ...] | None = None,
+                warn: Callable[[str], None] | None = None) -> Policy:
     """The policy of ``seed_index`` in the checkpoint of iteration ``checkpoint`` (default: the
-    newest); ``tree_free``: its proposal alone (`Policy.tree_free`); ``tree``: ``tree.*`` settings
+    newest that reads, `checkpoint.find_readable`: ``warn`` gets the line naming a corrupt newer
+    one); ``tree_free``: its proposal alone (`Policy.tree_free`); ``tree``: ``tree.*`` settings
     of a tree at evaluation (`eval_config`), on a run of any depth."""
     runtime.setup()  # before anything is lowered (see stmax_mjx/runtime.py)
     run_dir = pathlib.Path(run_dir)
@@ -232,7 +242,7 @@ def load_policy(run_dir: pathlib.Path | str, checkpoint: int | None = None,
         raise EvalError("--policy proposal acts without a tree: it takes no --set tree.* settings")
     if tree:
         cfg = eval_config(run_cfg, tree)  # before loading anything
-    path = ckpt.find(run_dir / "checkpoints", checkpoint)
+    path = ckpt.find_readable(run_dir / "checkpoints", checkpoint, warn)
     meta = ckpt.read_meta(path)
     if meta.get("task") != cfg.task:
         raise ckpt.CheckpointError(

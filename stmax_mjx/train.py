@@ -32,6 +32,7 @@ import numpy as np
 
 from stmax_mjx import checkpoint, config, runtime, sharding
 from stmax_mjx.ppo import PPO, TrainState
+from stmax_mjx.progress import CompileStatus
 from stmax_mjx.runs import (  # noqa: F401  (re-exported: their home was this module)
     MetricsLog,
     RunError,
@@ -289,14 +290,15 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
     meta = {"task": cfg.task, "num_seeds": cfg.train.num_seeds, "num_envs": cfg.env.num_envs}
     t0 = time.perf_counter()
     if resume:
-        path = checkpoint.find(ckpt_dir)
+        path = checkpoint.find_readable(ckpt_dir)  # the newest that reads (a warning names others)
         ts, ck_meta = checkpoint.load(path, trainer.template(), expect=meta)
         ts = trainer.place(ts)
         start = int(ck_meta["iteration"])
-        log.truncate(start)
+        print(f"resuming from iteration {start} ({start * cfg.batch_size} env steps per seed, "
+              f"{path.name})", file=sys.stderr)
+        log.truncate(start)  # the records after the checkpoint actually used
         prior_time = float(ck_meta.get("time", 0.0))
     else:
-        ts = trainer.init(seed_keys(cfg))
         start, prior_time = 0, 0.0
     n_iter, k = cfg.num_iterations, trainer.per_call
     if start % k:
@@ -309,6 +311,12 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
     # compute of a run, in task steps per seed (evaluation's steps are not counted).
     task_steps_per_env_step = trainer.ppo.policy.training_task_steps_per_decision
     bar = _progress(progress, n_iter * steps_per_iter, start * steps_per_iter, cfg.task)
+    # until the first call returns: "compiling N s" on the bar, or a line before and after
+    status = (CompileStatus("the training iteration" + (" and the evaluation" if cfg.eval.every
+                                                         else ""), bar).start()
+              if compiling and start < end else None)
+    if not resume:
+        ts = trainer.init(seed_keys(cfg))  # compiles init while the other two compile
     last_eval: float | None = None
     compile_time = None
     steady_time = 0.0
@@ -323,6 +331,8 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
         nonlocal compile_time, steady_time, t_mark
         fetched = jax.device_get(metrics)
         now = time.perf_counter()
+        if status is not None:
+            status.stop()
         dt, t_mark = now - t_mark, now
         if compile_time is None:
             compile_time = dt

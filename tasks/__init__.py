@@ -13,8 +13,10 @@ calls ``stmax_mjx.runtime.setup()`` first: it installs MuJoCo's contact geometry
 from __future__ import annotations
 
 import importlib
+from typing import TYPE_CHECKING, Any
 
-from tasks.base import ModelEdit, State, Task
+if TYPE_CHECKING:
+    from tasks.base import ModelEdit, State, Task
 
 # name -> (module, class). Modules are imported on first use.
 _REGISTRY: dict[str, tuple[str, str]] = {
@@ -48,7 +50,51 @@ _REGISTRY: dict[str, tuple[str, str]] = {
     "walker-run": ("tasks.walker", "Run"),
 }
 
+# name -> (obs_size, action_size, control_timestep, n_substeps, episode_length): what
+# `Task.describe` computes once the model is built, kept here so that `stmax tasks` lists the
+# tasks without building any (tests/test_cli_tasks.py checks every row against the built task).
+_DESCRIPTIONS: dict[str, tuple[int, int, float, int, int]] = {
+    "acrobot-swingup": (6, 1, 0.01, 1, 1000),
+    "acrobot-swingup_sparse": (6, 1, 0.01, 1, 1000),
+    "ball_in_cup-catch": (8, 2, 0.02, 10, 1000),
+    "cartpole-balance": (5, 1, 0.01, 1, 1000),
+    "cartpole-balance_sparse": (5, 1, 0.01, 1, 1000),
+    "cartpole-swingup": (5, 1, 0.01, 1, 1000),
+    "cartpole-swingup_sparse": (5, 1, 0.01, 1, 1000),
+    "cheetah-run": (17, 6, 0.01, 1, 1000),
+    "finger-spin": (9, 2, 0.02, 2, 1000),
+    "finger-turn_easy": (12, 2, 0.02, 2, 1000),
+    "finger-turn_hard": (12, 2, 0.02, 2, 1000),
+    "fish-swim": (24, 5, 0.04, 10, 1000),
+    "fish-upright": (21, 5, 0.04, 10, 1000),
+    "hopper-hop": (15, 4, 0.02, 4, 1000),
+    "hopper-stand": (15, 4, 0.02, 4, 1000),
+    "humanoid-run": (67, 21, 0.025, 5, 1000),
+    "humanoid-stand": (67, 21, 0.025, 5, 1000),
+    "humanoid-walk": (67, 21, 0.025, 5, 1000),
+    "manipulator-bring_ball": (44, 5, 0.01, 10, 1000),
+    "pendulum-swingup": (3, 1, 0.02, 1, 1000),
+    "point_mass-easy": (4, 2, 0.02, 1, 1000),
+    "reacher-easy": (6, 2, 0.02, 1, 1000),
+    "reacher-hard": (6, 2, 0.02, 1, 1000),
+    "swimmer-swimmer15": (61, 14, 0.03, 15, 1000),
+    "swimmer-swimmer6": (25, 5, 0.03, 15, 1000),
+    "walker-run": (24, 6, 0.025, 10, 1000),
+    "walker-stand": (24, 6, 0.025, 10, 1000),
+    "walker-walk": (24, 6, 0.025, 10, 1000),
+}
+
 _CACHE: dict[str, Task] = {}
+
+
+def __getattr__(name: str) -> Any:
+    """`Task`, `State`, `ModelEdit` (and `tasks.base`) on first use: ``import tasks`` itself
+    imports neither JAX nor MuJoCo (`describe` and `names` need neither)."""
+    if name in ("ModelEdit", "State", "Task", "base"):
+        from tasks import base
+
+        return base if name == "base" else getattr(base, name)
+    raise AttributeError(f"module 'tasks' has no attribute {name!r}")
 
 
 class UnknownTaskError(KeyError):
@@ -70,6 +116,15 @@ def task_class(name: str) -> type[Task]:
     return getattr(importlib.import_module(module), cls)
 
 
+def describe(name: str) -> dict[str, Any]:
+    """``load(name).describe()`` without building the task (a table of this module)."""
+    if name not in _REGISTRY:
+        raise UnknownTaskError(f"unknown task {name!r}; known tasks: {', '.join(names())}")
+    obs, act, dt, substeps, length = _DESCRIPTIONS[name]
+    return {"name": name, "obs_size": obs, "action_size": act, "control_timestep": dt,
+            "n_substeps": substeps, "episode_length": length}
+
+
 def load(name: str) -> Task:
     """The task ``name`` (one instance per process: building the MJX model is not free)."""
     if name not in _CACHE:
@@ -77,4 +132,5 @@ def load(name: str) -> Task:
     return _CACHE[name]
 
 
-__all__ = ["ModelEdit", "State", "Task", "UnknownTaskError", "load", "names", "task_class"]
+__all__ = ["ModelEdit", "State", "Task", "UnknownTaskError", "describe", "load", "names",
+           "task_class"]

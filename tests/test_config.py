@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 
 import pytest
@@ -141,3 +142,55 @@ def test_tree_config_checks():
     ]:
         with pytest.raises(ConfigError, match=message):
             config.load("cartpole-swingup", overrides=overrides, preset="none")
+
+
+def test_yaml_syntax_error_is_one_line_with_line_and_column(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("ppo:\n  gamma: 0.9\n  lr: [1, 2\nenv: {}\n")
+    with pytest.raises(ConfigError) as e:
+        config.load("cartpole-balance", config_file=bad)
+    msg = str(e.value)
+    assert "\n" not in msg
+    assert msg == (f"{bad}: not valid YAML: line 4, column 4: expected ',' or ']', but got ':' "
+                   "(while parsing a flow sequence at line 3, column 7)")
+    run = tmp_path / "run"  # a run directory's config.yaml: the same one line
+    run.mkdir()
+    (run / "config.yaml").write_text("task: cartpole-balance\n tree: 1\n")
+    from stmax_mjx import runs
+    with pytest.raises(ConfigError) as e:
+        runs.load_run_config(run)
+    assert str(e.value) == (f"{run / 'config.yaml'}: not valid YAML: line 2, column 6: mapping "
+                            "values are not allowed here")
+
+
+def test_short_branching_is_padded_said_and_saved_padded():
+    notes = []
+    cfg = config.load("cartpole-swingup", overrides=["tree.depth=3", "tree.branching=[8]"],
+                      preset="none", notes=notes)
+    assert notes == ["tree.branching [8] padded to [8, 8, 8] for tree.depth=3"]
+    assert cfg.tree.branching == (8, 8, 8) == cfg.tree.shape_branching()
+    assert config.from_run_dict(yaml.safe_load(config.dump(cfg))).tree.branching == (8, 8, 8)
+    short = dataclasses.replace(cfg, tree=dataclasses.replace(cfg.tree, branching=(8,)))  # an old run
+    assert config.tree_memory_bytes(short) == config.tree_memory_bytes(cfg)
+    notes.clear()
+    full = config.load("cartpole-swingup", overrides=["tree.depth=2", "tree.branching=[8,2]"],
+                       preset="none", notes=notes)
+    assert notes == [] and full.tree.branching == (8, 2)
+    assert config.load("cartpole-swingup", preset="none", notes=notes).tree.branching == (8,)  # depth 0
+    assert notes == []
+
+
+def test_rounded_budget_is_said():
+    cfg = config.load("cartpole-swingup", preset="none", overrides=[
+        "train.total_env_steps=1000", "env.num_envs=32", "ppo.num_steps=8"])
+    assert config.rounding_note(cfg) == ("train.total_env_steps 1000 -> 1024: whole iterations of "
+                                         "env.num_envs 32 x ppo.num_steps 8 = 256 env steps")
+    cfg = config.load("cartpole-swingup", preset="none", overrides=[
+        "train.total_env_steps=1000", "env.num_envs=32", "ppo.num_steps=8",
+        "train.iterations_per_call=3", "eval.every=3", "train.checkpoint_every=3"])
+    assert config.rounding_note(cfg) == (
+        "train.total_env_steps 1000 -> 1536: whole iterations of env.num_envs 32 x ppo.num_steps 8 "
+        "= 256 env steps x train.iterations_per_call 3 = 768")
+    cfg = config.load("cartpole-swingup", preset="none", overrides=[
+        "train.total_env_steps=1024", "env.num_envs=32", "ppo.num_steps=8"])
+    assert config.rounding_note(cfg) is None

@@ -257,12 +257,30 @@ def _ci(v: dict[str, Any], name: str) -> str:
     return f"{_fmt(v[name])} [{_fmt(lo)}, {_fmt(hi)}]"
 
 
+def format_source(source: dict[str, Any]) -> str:
+    """A measurement's ``source`` (`resolve_run`'s description) as text: ``key value, ...``."""
+    if source.get("initial"):
+        return "initial parameters"
+
+    def value(v: Any) -> str:
+        if isinstance(v, list):
+            if v and all(x == v[0] for x in v):  # one per seed, all the same
+                return value(v[0])
+            return "/".join(value(x) for x in v)
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+    names = {"run_dir": "run", "iterations": "checkpoint", "at_return": "at return",
+             "returns": "return", "final_returns": "final return"}
+    return ", ".join(f"{names.get(k, k)} {value(v)}" for k, v in source.items())
+
+
 def format_table(doc: dict[str, Any]) -> str:
     """The stdout table of a measurement: one line per configuration and group."""
     head = (f"{'config':<10} {'group':<9} {'params':>6} {'variance [95%]':>28} {'|mean g|^2':>10} "
             f"{'normalised var [95%]':>28} {'cosine [95%]':>28} {'nvar/d0':>8} {'gamma^2d':>8}")
     lines = [f"{doc['task']}: {doc['seeds']} seed(s) x {doc['batches']} batches of "
-             f"{doc['num_envs']} envs x {doc['num_steps']} steps; source {doc['source']}", head,
+             f"{doc['num_envs']} envs x {doc['num_steps']} steps; source: "
+             f"{format_source(doc['source'])}", head,
              "-" * len(head)]
     for r in doc["configs"]:
         for group, v in r["groups"].items():
