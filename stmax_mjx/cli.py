@@ -326,10 +326,10 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
-    # before anything imports mujoco (MUJOCO_GL) or lowers a task step (see stmax_mjx/runtime.py)
-    runtime.setup()
     if args.func is _cmd_tasks:  # a static table: imports neither JAX nor MuJoCo, builds no model
         return args.func(args)
+    # before anything imports mujoco (MUJOCO_GL) or lowers a task step (see stmax_mjx/runtime.py)
+    runtime.setup()
     from stmax_mjx.checkpoint import CheckpointError
     from stmax_mjx.config import ConfigError
     from stmax_mjx.exported import ExportError

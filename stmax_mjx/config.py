@@ -322,15 +322,6 @@ def read_yaml(path: pathlib.Path | str) -> dict[str, Any]:
     return data
 
 
-def _split_presets(data: dict[str, Any], source: str) -> tuple[dict[str, Any], dict[str, Any]]:
-    data = dict(data)
-    presets = data.pop("presets", {}) or {}
-    if not isinstance(presets, dict) or set(presets) - set(PRESETS):
-        raise ConfigError(f"{source}: presets must be a mapping with keys among {list(PRESETS)}")
-    return data, presets
-
-
-# A run's config.yaml holds every key of the code that wrote it. A key added later whose default is
 def yaml_error_line(e: yaml.YAMLError) -> str:
     """PyYAML's multi-line message as one line: ``line L, column C: what (while ...)``."""
     mark = getattr(e, "problem_mark", None)
@@ -344,6 +335,15 @@ def yaml_error_line(e: yaml.YAMLError) -> str:
     return where + problem
 
 
+def _split_presets(data: dict[str, Any], source: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    data = dict(data)
+    presets = data.pop("presets", {}) or {}
+    if not isinstance(presets, dict) or set(presets) - set(PRESETS):
+        raise ConfigError(f"{source}: presets must be a mapping with keys among {list(PRESETS)}")
+    return data, presets
+
+
+# A run's config.yaml holds every key of the code that wrote it. A key added later whose default is
 # not what that code did is read, where the file lacks it, as the value the run trained with.
 RUN_BACKFILL: dict[str, dict[str, Any]] = {
     "tree": {"distill_coef": 0.0},  # distillation did not exist: the runs trained without it
@@ -370,6 +370,7 @@ def load(
     overrides: list[str] | None = None,
     preset: str | None = None,
     config_dir: pathlib.Path = CONFIG_DIR,
+    notes: list[str] | None = None,
 ) -> Config:
     """Resolve a run's config (see the module docstring for the order of the layers). A
     ``tree.branching`` shorter than ``tree.depth`` is padded with its last entry (``notes``, a
@@ -432,7 +433,6 @@ def validate(cfg: Config, check_memory: bool = True) -> None:
         "ppo.num_steps": cfg.ppo.num_steps,
         "ppo.num_epochs": cfg.ppo.num_epochs,
         "ppo.num_minibatches": cfg.ppo.num_minibatches,
-    notes: list[str] | None = None,
         "train.total_env_steps": cfg.train.total_env_steps,
         "train.num_seeds": cfg.train.num_seeds,
         "train.checkpoint_every": cfg.train.checkpoint_every,
