@@ -20,7 +20,6 @@ ppo:
   num_epochs: 16
   num_minibatches: 2
   learning_rate: 0.001
-  lr_schedule: constant
   gamma: 0.995
   gae_lambda: 0.95
   clip_eps: 0.3

@@ -36,10 +36,12 @@ class EnvConfig:
     num_envs: int = 2048
     """Parallel training environments per seed (E)."""
     reset_pool: int = 0
-    """Initial states drawn once per run to restart ended episodes from (0: max(num_envs, 256))."""
+    """Initial states drawn once per run to restart ended episodes from (0: max(num_envs, 256)).
+    Larger: more distinct restarts; smaller: less memory and start-up time for a costly reset."""
     stagger: bool = True
     """Truncate each env's first episode after a random number of steps, spreading the envs over
-    the episode (dm-control episodes have a fixed length, so they would all reset together)."""
+    the episode (dm-control episodes have a fixed length, so they would all reset together).
+    False: every first episode runs its full length (early training returns not cut short)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,13 +51,17 @@ class NetworkConfig:
     value_hidden: tuple[int, ...] = (256, 256, 256, 256, 256)
     """Hidden layer sizes of the critic MLP."""
     activation: Literal["swish", "tanh", "relu", "elu"] = "swish"
-    """Hidden activation of both networks."""
+    """Hidden activation of both networks (swish: Brax PPO's; tanh: SB3's and CleanRL's MuJoCo
+    PPO, to compare with those)."""
     init_log_std: float = 0.0
-    """Initial log standard deviation of the Gaussian before the tanh squash."""
+    """Initial log standard deviation of the Gaussian before the tanh squash: more or less
+    exploration at the start of training."""
     min_std: float = 0.001
-    """Lower bound added to the softplus-parametrised standard deviation."""
+    """Lower bound added to the softplus-parametrised standard deviation: raise it to keep a
+    policy exploring (and its log-densities bounded) late in training."""
     state_dependent_std: bool = True
-    """Std is an output of the actor (True) or a free parameter vector (False)."""
+    """Std is an output of the actor (True, Brax PPO's) or a free parameter vector (False, SB3's
+    and CleanRL's), to compare with either."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,27 +73,28 @@ class PPOConfig:
     num_minibatches: int = 2
     """Minibatches per epoch; must divide num_envs * num_steps."""
     learning_rate: float = 1e-3
-    """Adam learning rate (peak, if a schedule is used)."""
-    lr_schedule: Literal["constant", "linear"] = "constant"
-    """Learning-rate schedule over the run."""
+    """Adam learning rate, constant over the run; MuJoCo Playground's per-task Brax PPO settings
+    vary it (as they vary gae_lambda, vf_coef and max_grad_norm), so a task config can match them."""
     gamma: float = 0.995
     """Discount."""
     gae_lambda: float = 0.95
-    """GAE lambda."""
+    """GAE lambda (bias-variance trade-off of the advantages; a per-task PPO setting)."""
     clip_eps: float = 0.3
     """PPO ratio clipping."""
     vf_coef: float = 0.5
-    """Value loss coefficient."""
+    """Value loss coefficient (a per-task PPO setting)."""
     ent_coef: float = 1e-2
     """Entropy bonus coefficient."""
     max_grad_norm: float = 1.0
-    """Global-norm gradient clipping."""
+    """Global-norm gradient clipping (a per-task PPO setting; raise it if clipping slows learning)."""
     reward_scaling: float = 10.0
     """Rewards are multiplied by this before GAE and the value loss."""
     normalize_obs: bool = True
-    """Running mean/variance observation normalisation."""
+    """Running mean/variance observation normalisation (false: for observations already in unit
+    scale, or to measure what it adds)."""
     normalize_advantages: bool = True
-    """Per-minibatch advantage normalisation."""
+    """Per-minibatch advantage normalisation (false: the unnormalised PPO objective, whose step size
+    follows the reward scale)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,13 +110,15 @@ class TrainConfig:
     total_env_steps: int = 60_000_000
     """Env steps per seed; rounded up to whole iterations."""
     seed: int = 0
-    """Seed of the first run; seed i of --seeds N uses seed + i."""
+    """Seed of the first run; seed i of --seeds N uses seed + i (set it to add seeds to a study from
+    another process without repeating one)."""
     num_seeds: int = 1
     """Independent runs vmapped in one process."""
     checkpoint_every: int = 50
     """Write a checkpoint every this many iterations (and after the last)."""
     keep_checkpoints: int = 3
-    """How many checkpoints to keep (the newest)."""
+    """How many checkpoints to keep (the newest); more: `stmax variance --checkpoint/--at-return`
+    and `stmax eval` can read earlier points (docs/variance.md's stages keep them all)."""
     iterations_per_call: int = 1
     """Iterations run inside one jitted call (a ``lax.scan``); the host logs their metrics after
     the call. More than 1 saves the host's per-call cost (dispatch, fetching metrics) on a GPU.
@@ -118,7 +127,8 @@ class TrainConfig:
     variance_every: int = 0
     """Every this many iterations, record the policy-gradient variance figures of ``stmax
     variance`` (16 batches of the run's own policy at its current parameters) into metrics.jsonl as
-    a ``{"kind": "variance"}`` row; 0: never. A multiple of iterations_per_call."""
+    a ``{"kind": "variance"}`` row; 0: never. A multiple of iterations_per_call. To follow the
+    gradient's variance along one run (docs/variance.md, "Along training")."""
     devices: int = 0
     """Devices of this host to train on, data parallel over the env axis (`stmax_mjx.sharding`):
     each device steps env.num_envs / devices envs of every seed; 0: every device JAX sees. The same
@@ -145,9 +155,8 @@ class TreeConfig:
     max_width: int = 0
     """Prune levels wider than this many nodes (0: no pruning)."""
     gaussian_sigma: float = 0.3
-    """Noise of the gaussian behaviour, as a fraction of the action box half-width."""
-    mean_candidate: bool = False
-    """Root candidate 1 is the proposal mean instead of a sample."""
+    """Noise of the gaussian behaviour, as a fraction of the action box half-width: how far the
+    subtree's actions stray from the root candidate's (smaller: a more local search)."""
     edge_steps: int = 1
     """Control steps each tree edge holds its action for: the tree looks depth x edge_steps control
     steps ahead at depth x edges' cost in task steps; a decision still executes one control step of
@@ -156,18 +165,18 @@ class TreeConfig:
     """Initial inverse temperature beta (learned as log beta)."""
     learn_beta: bool = True
     """Train log beta through the policy loss (else it stays at beta_init)."""
-    candidate_ent_coef: float = 0.0
-    """Entropy bonus coefficient of the distribution over candidates."""
     distill_coef: float = 0.1
     """Weight of the distillation loss: the cross-entropy -sum_k p_k log pi_phi(a_k|s) that moves the
     proposal towards the tree's acting-time distribution p over its root candidates (0: off). At the
     default 0.1 docs/benchmarks.md's distillation benchmark measured a tree-free policy at least as
     good as depth-0 PPO's and no worse a tree; at 1 two of three tasks' deeper trees learned worse."""
     leaf_hidden: tuple[int, ...] = (256, 256)
-    """Hidden sizes of the learned leaf head (leaf: learned)."""
+    """Hidden sizes of the learned leaf head (leaf: learned): its capacity, sized like the critic's
+    for a task with larger observations."""
     memory_budget_gb: float = 16.0
     """Refuse configs whose tree memory (stored context E x T x leaves x obs, plus the physics data
-    of the widest level during expansion; all seeds) exceeds this many GiB."""
+    of the widest level during expansion; all seeds) exceeds this many GiB: raise it on a card with
+    more memory, lower it on a smaller one, before a run fails out of memory."""
 
     def shape_branching(self) -> tuple[int, ...]:
         """``branching`` padded/cut to ``depth`` entries (`load` saves it padded; a run directory
@@ -350,10 +359,40 @@ RUN_BACKFILL: dict[str, dict[str, Any]] = {
 }
 
 
+# Keys since removed, each with the value the code trained with by default and what its other values
+# did. A run's config.yaml holding one at that default is read without it (the run trained as
+# today's code does); at another value it is refused (the code can no longer train it).
+RUN_REMOVED: dict[str, dict[str, tuple[Any, str]]] = {
+    "ppo": {"lr_schedule": ("constant", "a learning rate that decayed linearly to 0")},
+    "tree": {
+        "mean_candidate": (False, "root candidate 1 the proposal mean instead of a sample"),
+        "candidate_ent_coef": (0.0, "an entropy bonus on the distribution over candidates"),
+    },
+}
+
+
+def _drop_removed(data: dict[str, Any]) -> dict[str, Any]:
+    out = dict(data)
+    for section, keys in RUN_REMOVED.items():
+        if not isinstance(out.get(section), dict):
+            continue
+        out[section] = dict(out[section])
+        for key, (default, what) in keys.items():
+            if key not in out[section]:
+                continue
+            value = out[section].pop(key)
+            if value != default or isinstance(value, bool) != isinstance(default, bool):
+                raise ConfigError(f"{section}.{key}: this option was removed; the run trained with "
+                                  f"{section}.{key}={value!r} ({what}), which this code cannot "
+                                  f"reproduce")
+    return out
+
+
 def from_run_dict(data: dict[str, Any]) -> Config:
     """`from_dict` of a run's ``config.yaml``: keys it lacks from `RUN_BACKFILL` take the value the
-    run trained with, not today's default."""
-    return from_dict(merge(RUN_BACKFILL, data))
+    run trained with, not today's default; keys of `RUN_REMOVED` at their old default are dropped,
+    at another value refused."""
+    return from_dict(merge(RUN_BACKFILL, _drop_removed(data)))
 
 
 def from_dict(data: dict[str, Any], check_memory: bool = True) -> Config:
@@ -491,7 +530,7 @@ def validate(cfg: Config, check_memory: bool = True) -> None:
             raise ConfigError(f"tree.branching: {len(t.branching)} widths for depth {t.depth}")
         try:
             TreeShape(t.shape_branching() if t.branching else (), t.behaviour, t.max_width,
-                      t.gaussian_sigma, t.mean_candidate, t.edge_steps)
+                      t.gaussian_sigma, t.edge_steps)
         except TreeShapeError as e:
             raise ConfigError(f"tree.{e.key}: {e.message}") from None
         if t.branching[0] < 2:
@@ -501,12 +540,6 @@ def validate(cfg: Config, check_memory: bool = True) -> None:
                               f"got {cfg.ppo.gamma}")
         if not t.beta_init > 0:
             raise ConfigError(f"tree.beta_init: must be > 0, got {t.beta_init}")
-        if t.estimator == "exact" and t.mean_candidate:
-            raise ConfigError("tree.estimator: exact needs every root candidate sampled, but "
-                              "tree.mean_candidate makes candidate 1 the proposal mean, which has no "
-                              "density; use tree.estimator=snis or tree.mean_candidate=false")
-        if t.candidate_ent_coef < 0:
-            raise ConfigError(f"tree.candidate_ent_coef: must be >= 0, got {t.candidate_ent_coef}")
         if t.distill_coef < 0:
             raise ConfigError(f"tree.distill_coef: must be >= 0, got {t.distill_coef}")
         if check_memory:

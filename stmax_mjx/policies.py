@@ -71,8 +71,8 @@ class Terms:
     Attributes:
       log_prob: (B,) or (B, P) log-probability of each stored decision (as `Act.log_prob`).
       entropy: () mean entropy of the Gaussian proposal (weighted by ``ppo.ent_coef``).
-      bonus: () the policy's own weighted bonus, subtracted from the loss (0 for the Gaussian; the
-        tree's candidate entropy bonus minus its weighted distillation loss).
+      bonus: () the policy's own weighted bonus, subtracted from the loss (0 for the Gaussian; minus the
+        tree's weighted distillation loss).
       metrics: the policy's own metrics (logged with the loss's).
     """
 
@@ -188,7 +188,7 @@ class TreePolicy(BasePolicy):
         super().__init__(cfg, task)
         t = cfg.tree
         self.shape = TreeShape(t.shape_branching(), t.behaviour, t.max_width, t.gaussian_sigma,
-                               t.mean_candidate, t.edge_steps)
+                               t.edge_steps)
         self.leaf_net = (networks.Critic(t.leaf_hidden, cfg.network.activation)
                          if t.leaf == "learned" else None)
         # One level's step over its nodes: under the vmap over envs (and seeds), one physics call
@@ -223,8 +223,8 @@ class TreePolicy(BasePolicy):
         level (`tree.expand`)."""
         step = self.node_step
 
-        def propose(obs, k, mean=False):
-            action, u, logp = self.sample_proposal(params, self.normalize(stats, obs), k, mean)
+        def propose(obs, k):
+            action, u, logp = self.sample_proposal(params, self.normalize(stats, obs), k)
             return u, action, logp
 
         def score(obs):
@@ -287,13 +287,10 @@ class TreePolicy(BasePolicy):
         mean, std = self.proposal(params, obs)
         proposal = networks.log_prob(tree.u, mean[:, None], std[:, None], self.action_low,
                                      self.action_high)  # (B, K)
-        density = proposal
-        if self.cfg.tree.mean_candidate:  # candidate 1 was not sampled: no density correction
-            proposal = proposal.at[:, 0].set(tree.log_prob[:, 0])
         logp, dist = self.estimator(self.logits(params, tree), proposal, tree.log_prob, record["choice"])
         cand_entropy = jnp.mean(softtreemax.entropy(dist))
-        distill = distill_loss(record["logits"], density)
-        bonus = self.cfg.tree.candidate_ent_coef * cand_entropy
+        distill = distill_loss(record["logits"], proposal)
+        bonus = jnp.zeros((), logp.dtype)
         if self.cfg.tree.distill_coef:  # at 0 the loss is only logged: nothing of it reaches the gradient
             bonus = bonus - self.cfg.tree.distill_coef * distill
         return Terms(log_prob=logp,

@@ -184,11 +184,8 @@ class PPO:
         self.env = BatchedEnv(self.task, cfg.env.num_envs, cfg.env.reset_pool or None)
         self.policy = policy if policy is not None else policies.make(cfg, self.task)
         p = cfg.ppo
-        steps = cfg.num_iterations * p.num_epochs * p.num_minibatches
-        lr = (optax.linear_schedule(p.learning_rate, 0.0, steps)
-              if p.lr_schedule == "linear" else p.learning_rate)
         self.optimizer = optax.chain(optax.clip_by_global_norm(p.max_grad_norm),
-                                     optax.adam(lr, eps=1e-5))
+                                     optax.adam(p.learning_rate, eps=1e-5))
         # ``shard_envs(tree, axis)``: the same tree with that axis of its per-env leaves split over
         # devices (`stmax_mjx.sharding.Sharder.constrain`); None on one device.
         self.shard_envs: Callable[[Any, int], Any] | None = None

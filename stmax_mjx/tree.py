@@ -53,7 +53,6 @@ class TreeShape:
       behaviour: ``proposal`` | ``gaussian`` | ``uniform`` (actions inside the tree).
       max_width: prune levels wider than this (0: never).
       gaussian_sigma: noise of the ``gaussian`` behaviour, as a fraction of the action box half-width.
-      mean_candidate: root candidate 1 is the proposal mean instead of a sample.
       edge_steps: control steps each edge holds its action for (m).
     """
 
@@ -61,7 +60,6 @@ class TreeShape:
     behaviour: str = "proposal"
     max_width: int = 0
     gaussian_sigma: float = 0.3
-    mean_candidate: bool = False
     edge_steps: int = 1
 
     def __post_init__(self) -> None:
@@ -154,8 +152,8 @@ class Tree:
     valid: jax.Array
 
 
-# propose(obs (N, D) raw, key, mean=False) -> (u (N, A), action (N, A), log_prob (N,)).
-ProposeFn = Callable[..., tuple[jax.Array, jax.Array, jax.Array]]
+# propose(obs (N, D) raw, key) -> (u (N, A), action (N, A), log_prob (N,)): samples of the proposal.
+ProposeFn = Callable[[jax.Array, jax.Array], tuple[jax.Array, jax.Array, jax.Array]]
 # score(obs (N, D) raw) -> W (N,)
 ScoreFn = Callable[[jax.Array], jax.Array]
 # step(states (N,), actions (N, A)) -> states (N,): the task's step over a batch of nodes.
@@ -243,9 +241,6 @@ def expand(
     keys = jax.random.split(key, 2 * shape.depth + 1)
     obs = jnp.broadcast_to(root.obs, (K,) + root.obs.shape)
     u, cand, logp = propose(obs, keys[0])
-    if shape.mean_candidate:
-        u0, a0, lp0 = propose(obs[:1], keys[0], mean=True)
-        u, cand, logp = u.at[0].set(u0[0]), cand.at[0].set(a0[0]), logp.at[0].set(lp0[0])
     nodes = step(jax.tree.map(lambda x: jnp.broadcast_to(x, (K,) + x.shape), root), cand)
     children = nodes  # after the first control step: what executing a candidate reaches
     ret = reward_scale * nodes.reward

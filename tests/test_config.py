@@ -132,8 +132,6 @@ def test_tree_config_checks():
         config.load("cartpole-swingup", overrides=["tree.variant=F"], preset="none")
     for overrides, message in [
         (["tree.estimator=mc"], r"tree\.estimator: 'mc' is not one of \['snis', 'exact'\]"),
-        (["tree.depth=1", "tree.estimator=exact", "tree.mean_candidate=true"],
-         r"tree\.estimator: exact needs every root candidate sampled"),
         (["tree.depth=1", "ppo.gamma=0"], r"ppo\.gamma: must be > 0 with a tree"),
         (["tree.depth=1", "tree.branching=[4,0]"], r"tree\.branching: 2 widths for depth 1"),
         (["tree.depth=2", "tree.branching=[4,0]"], r"tree\.branching: must be positive widths"),
@@ -142,6 +140,47 @@ def test_tree_config_checks():
     ]:
         with pytest.raises(ConfigError, match=message):
             config.load("cartpole-swingup", overrides=overrides, preset="none")
+
+
+REMOVED = [("ppo", "lr_schedule", "linear"), ("tree", "mean_candidate", True),
+           ("tree", "candidate_ent_coef", 0.3)]
+
+
+@pytest.mark.parametrize("section,key,other", REMOVED, ids=lambda x: str(x))
+def test_removed_keys_in_old_runs(tmp_path, section, key, other):
+    """A run's config.yaml written before an option was removed loads where it holds the option's
+    old default (the key is dropped), and is a one-line error naming the value it trained with
+    otherwise; ``--set`` of the key is the ordinary unknown-key error."""
+    from stmax_mjx import runs
+
+    default = config.RUN_REMOVED[section][key][0]
+    data = config.to_dict(config.load("cartpole-swingup", preset="cpu"))
+    data[section][key] = default
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(data))
+    assert runs.load_run_config(tmp_path) == config.load("cartpole-swingup", preset="cpu")
+    data[section][key] = other
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError) as err:
+        runs.load_run_config(tmp_path)
+    assert "\n" not in str(err.value)
+    assert f"{section}.{key}: this option was removed; the run trained with " \
+           f"{section}.{key}={other!r}" in str(err.value)
+    with pytest.raises(ConfigError, match=rf"unknown config key {section}\.{key}; known keys"):
+        config.load("cartpole-swingup", overrides=[f"{section}.{key}={default}"], preset="none")
+    with pytest.raises(ConfigError, match=rf"unknown config key {section}\.{key}"):
+        config.from_dict(data)  # only a run's config.yaml gets the rule
+
+
+def test_committed_run_configs_load():
+    """Every run directory committed under benchmarks/results (written by the code of its day)
+    loads with today's code."""
+    from stmax_mjx import runs
+
+    results = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "results"
+    dirs = sorted(p.parent for p in results.rglob("config.yaml"))
+    assert dirs
+    for d in dirs:
+        runs.load_run_config(d)
 
 
 def test_yaml_syntax_error_is_one_line_with_line_and_column(tmp_path):

@@ -151,9 +151,9 @@ def _chain_step(state, action):
     return _chain_state(state.data + a, jnp.cos(state.data + a) + 0.3 * a)
 
 
-def _enumerate_propose(obs, key, mean=False):
+def _enumerate_propose(obs, key):
     """Every node's copies take the 3 actions in turn; the uniform proposal's log-probability."""
-    del key, mean
+    del key
     n = obs.shape[0]
     a = jnp.tile(jnp.asarray(ACTIONS, jnp.float32), n // 3)[:, None]
     return a, a, jnp.full((n,), -np.log(3.0), jnp.float32)
@@ -342,7 +342,7 @@ def test_log_prob_gradient_matches_finite_differences(leaf):
 def test_depth_zero_is_plain_ppo_bit_for_bit():
     default = _cfg()
     other = _cfg(depth=0, branching=[4, 2], variant="E", behaviour="uniform", leaf="learned",
-                 max_width=6, beta_init=3.0, candidate_ent_coef=0.5, mean_candidate=True)
+                 max_width=6, beta_init=3.0, estimator="exact", distill_coef=0.5)
     assert default != other and other.tree.depth == 0
     results = []
     for cfg in (default, other):
@@ -368,8 +368,7 @@ def test_depth_zero_is_plain_ppo_bit_for_bit():
 def test_tree_config_reaches_the_tree_shape():
     cfg = _cfg(depth=3, branching=[6, 2], max_width=10, behaviour="gaussian", gaussian_sigma=0.2)
     ppo = PPO(cfg)
-    assert ppo.policy.shape == TreeShape((6, 2, 2), "gaussian", 10, 0.2, False)
-    assert PPO(_cfg(depth=1, branching=[4], mean_candidate=True)).policy.shape.mean_candidate
+    assert ppo.policy.shape == TreeShape((6, 2, 2), "gaussian", 10, 0.2)
     assert dataclasses.replace(cfg.tree, depth=0).shape_branching() == ()
 
 
@@ -428,19 +427,6 @@ def test_acting_log_prob_and_loss_entropy_follow_the_variant_and_leaf(leaf):
                                    rtol=1e-5, err_msg=variant)
 
 
-def test_candidate_entropy_coefficient_lowers_the_loss_by_its_entropy():
-    _, ts, mb = _collected("value")
-    (base, m0), g0 = _loss_fn(_ppo_with("value"))(ts.params, mb)
-    (with_bonus, m1), g1 = _loss_fn(_ppo_with("value", candidate_ent_coef=0.3))(ts.params, mb)
-    np.testing.assert_allclose(float(with_bonus - base), -0.3 * float(m0["candidate_entropy"]),
-                               rtol=1e-4)
-    # the bonus's gradient raises the candidate entropy: a small step along -(g1 - g0) does
-    step = jax.tree.map(lambda a, b: -1e-3 * (a - b), g1, g0)
-    moved = jax.tree.map(lambda p, s: p + s, ts.params, step)
-    (_, m2), _ = _loss_fn(_ppo_with("value"))(moved, mb)
-    assert float(m2["candidate_entropy"]) > float(m0["candidate_entropy"])
-
-
 def test_learn_beta_and_value_pg_decide_which_parameters_the_policy_gradient_reaches():
     """With no value loss, no entropy bonus and no distillation the loss is the policy loss alone:
     log beta gets a gradient only with ``learn_beta``; the critic gets one only with ``leaf:
@@ -466,10 +452,9 @@ def test_learn_beta_and_value_pg_decide_which_parameters_the_policy_gradient_rea
         np.testing.assert_array_equal(a, b)
 
 
-def test_mean_candidate_has_no_density_correction_in_the_loss():
+def test_snis_density_correction_at_moved_parameters():
     """At moved actor parameters the loss's candidate distribution is softmax(l + log pi_new(a_k) -
-    log pi_old(a_k)) over the stored candidates, except candidate 1 with ``mean_candidate`` (not a
-    sample: no correction)."""
+    log pi_old(a_k)) over the stored candidates, the density computed here from its definition."""
     _, ts, mb = _collected("value")
     tree = mb["record"]["tree"]
     leaves, treedef = jax.tree.flatten(ts.params["actor"])
@@ -487,13 +472,10 @@ def test_mean_candidate_has_no_density_correction_in_the_loss():
                      - np.log(half * (1 - np.tanh(u) ** 2)), axis=-1)
     delta = log_new - np.asarray(tree.log_prob, np.float64)
     logits = _np_tree_logits(ppo, moved, tree, "C")
-    no_first = delta.copy()
-    no_first[:, 0] = 0.0
-    assert abs(_np_entropy(logits + delta) - _np_entropy(logits + no_first)) > 1e-2
-    for flag, d in ((False, delta), (True, no_first)):
-        (_, metrics), _ = _loss_fn(_ppo_with("value", mean_candidate=flag))(moved, mb)
-        np.testing.assert_allclose(float(metrics["candidate_entropy"]), _np_entropy(logits + d),
-                                   rtol=1e-4, err_msg=f"mean_candidate={flag}")
+    assert abs(_np_entropy(logits + delta) - _np_entropy(logits)) > 1e-2  # the correction matters
+    (_, metrics), _ = _loss_fn(ppo)(moved, mb)
+    np.testing.assert_allclose(float(metrics["candidate_entropy"]), _np_entropy(logits + delta),
+                               rtol=1e-4)
 
 
 def test_executed_step_from_the_tree_equals_stepping_the_env():

@@ -66,8 +66,8 @@ def _grid_propose(shape: TreeShape):
         level_of[width * b] = level
         width = shape.widths()[level]
 
-    def propose(obs, key, mean=False):
-        del key, mean
+    def propose(obs, key):
+        del key
         n = obs.shape[0]
         level = level_of[n]
         grid = ROOT if level == 0 else LEVEL[level - 1][: shape.branching[level]]
@@ -424,9 +424,9 @@ def _prune_step(state, action):
     return state.replace(data=x, obs=x[None], reward=jnp.asarray(1.5, jnp.float32) * jnp.cos(3.0 * x))
 
 
-def _prune_propose(obs, key, mean=False):
+def _prune_propose(obs, key):
     """Root candidate k takes PRUNE_ROOT[k]; copy j of a level-1 node takes PRUNE_LEVEL[j]."""
-    del key, mean
+    del key
     n = obs.shape[0]
     grid = jnp.asarray(PRUNE_ROOT if n == 3 else PRUNE_LEVEL, jnp.float32)
     a = jnp.tile(grid, n // grid.shape[0])[:, None]
@@ -480,24 +480,22 @@ def _chain_step(state, action):
     return _chain_state(state.data + action[0])
 
 
-def _noisy_propose(obs, key, mean=False):
-    """Proposal N(0.1, 0.05^2) in [-1, 1]; its mean with ``mean=True``; log-prob of the sample."""
+def _noisy_propose(obs, key):
+    """Proposal N(0.1, 0.05^2) in [-1, 1]; log-prob of the sample."""
     n = obs.shape[0]
-    u = jnp.full((n, 1), 0.1) if mean else 0.1 + 0.05 * jax.random.normal(key, (n, 1))
+    u = 0.1 + 0.05 * jax.random.normal(key, (n, 1))
     return u, jnp.clip(u, -1, 1), -0.5 * ((u[:, 0] - 0.1) / 0.05) ** 2
 
 
 @pytest.mark.parametrize("behaviour", ["gaussian", "uniform"])
 def test_behaviour_actions_inside_the_tree(behaviour):
     """Level-2 actions: parent action + N(0, (sigma * half-width)^2) clipped to the box, or uniform in
-    the box; the root candidate 0 is the proposal mean with ``mean_candidate``."""
-    shape = TreeShape((16, 256), behaviour=behaviour, gaussian_sigma=0.25, mean_candidate=True)
+    the box."""
+    shape = TreeShape((16, 256), behaviour=behaviour, gaussian_sigma=0.25)
     lo, hi = np.array([-1.0], np.float32), np.array([1.0], np.float32)
     x0 = 0.5
     tree = _np(jax.jit(lambda k: expand(shape, jax.vmap(_chain_step), _chain_state(x0), k,
                                         _noisy_propose, None, GAMMA, lo, hi))(jax.random.key(4)))
-    assert tree.candidates[0, 0] == np.float32(0.1) and tree.u[0, 0] == np.float32(0.1)
-    assert tree.log_prob[0] == 0.0
     parent = tree.candidates[tree.leaf_candidate, 0]
     second = tree.leaf_obs[:, 0] - x0 - parent  # the level-2 action of each leaf
     assert (second >= -1 - 1e-5).all() and (second <= 1 + 1e-5).all()
