@@ -323,3 +323,91 @@ def test_cli_train_cartpole_balance_learns(tmp_path, capsys):
     first, last = evals[0]["return_mean"], evals[-1]["return_mean"]
     assert last > SMOKE_THRESHOLD, f"eval returns {[round(r['return_mean']) for r in evals]}"
     assert last > first
+
+
+def test_resume_skips_a_corrupt_newest_checkpoint(full_run, tmp_path, capsys):
+    """`stmax train --resume`: a corrupt newest checkpoint is named in one warning line, the newest
+    valid one is used (said with its iteration and env steps), the metrics after it are dropped and
+    recomputed: the uninterrupted run again. Only where none reads, the one-line error."""
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(full_run, out)
+    (out / "summary.json").unlink()
+    bad = out / "checkpoints" / "ckpt_00000006.msgpack"
+    bad.write_bytes(bad.read_bytes()[:1000])  # e.g. a disk that filled up
+    assert cli.main(["train", "--resume", str(out), "--no-progress"]) == 0
+    err = capsys.readouterr().err.splitlines()
+    good = out / "checkpoints" / "ckpt_00000004.msgpack"
+    [warning] = [line for line in err if line.startswith("warning:")]
+    assert warning.startswith(f"warning: checkpoint {bad} (") and warning.endswith(
+        f") is unreadable; using {good}")
+    steps = _cfg().batch_size
+    assert f"resuming from iteration 4 ({4 * steps} env steps per seed, ckpt_00000004.msgpack)" in err
+    assert [r["iteration"] for r in _train_rows(out)] == [1, 2, 3, 4, 5, 6]
+    assert_same_run(full_run, out)
+    for p in checkpoint.list_checkpoints(out / "checkpoints"):
+        p.write_bytes(b"\x93garbage")
+    assert cli.main(["train", "--resume", str(out), "--no-progress"]) == 2
+    header, error = capsys.readouterr().err.strip().splitlines()  # the run's line, the error's
+    assert header.startswith("stmax train") and error.startswith("stmax train: error: checkpoint ")
+    assert "ckpt_00000006.msgpack is corrupt" in error
+
+
+def test_compile_status_on_the_bar_and_without_one():
+    """While compiling: the bar's postfix reads "compiling N s", ticking; without a bar a line when
+    it starts and one with the seconds when it ends."""
+    import io
+
+    from stmax_mjx.progress import CompileStatus
+
+    class Bar:
+        def __init__(self):
+            self.postfix = []
+
+        def set_postfix_str(self, s, refresh=True):
+            self.postfix.append(s)
+
+    bar = Bar()
+    status = CompileStatus("the training iteration", bar, interval=0.01).start()
+    time.sleep(0.1)
+    seconds = status.stop()
+    assert 0.1 <= seconds < 5 and status.stop() == seconds
+    assert len(bar.postfix) >= 3 and set(bar.postfix[:-1]) == {"compiling 0 s"}
+    assert bar.postfix[-1] == ""  # cleared for the training postfix
+    n = len(bar.postfix)
+    time.sleep(0.05)
+    assert len(bar.postfix) == n  # the ticker has stopped
+    stream = io.StringIO()
+    status = CompileStatus("the training iteration", stream=stream).start()
+    assert stream.getvalue() == "compiling the training iteration...\n"
+    status.stop()
+    assert stream.getvalue().splitlines()[1] == "compiled the training iteration in 0 s"
+
+
+def test_cli_train_says_rounding_and_padding_once(tmp_path, capsys, monkeypatch):
+    """The rounded budget and the padded branching, each one line at the start of `stmax train`
+    (training itself stubbed out: nothing compiles); the run directory's config states the shape."""
+    seen = {}
+
+    def fake_train(cfg, out, **kwargs):
+        seen["cfg"] = cfg
+        return {"env_steps_per_seed": cfg.num_iterations * cfg.batch_size, "wall_time_s": 0.0}
+
+    monkeypatch.setattr(train, "train", fake_train)
+    args = ["train", "cartpole-swingup", "--preset", "none", "--out", str(tmp_path / "r"),
+            "--set", "tree.depth=3", "tree.branching=[8]", "env.num_envs=32", "ppo.num_steps=8",
+            "train.total_env_steps=1000"]
+    assert cli.main(args) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert err[0] == "tree.branching [8] padded to [8, 8, 8] for tree.depth=3"
+    assert err[1] == ("train.total_env_steps 1000 -> 1024: whole iterations of env.num_envs 32 x "
+                      "ppo.num_steps 8 = 256 env steps")
+    assert sum("padded" in e for e in err) == 1 and sum("total_env_steps" in e for e in err) == 1
+    assert seen["cfg"].tree.branching == (8, 8, 8)
+    assert config.from_run_dict(config.yaml.safe_load(config.dump(seen["cfg"]))).tree.branching == (8, 8, 8)
+    args[-1] = "train.total_env_steps=1024"  # whole iterations, a full branching list: nothing said
+    args[args.index("tree.branching=[8]")] = "tree.branching=[8,8,8]"
+    assert cli.main(args) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and err[0].startswith("stmax train") and err[1].startswith("done:")
