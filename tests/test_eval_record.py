@@ -509,3 +509,28 @@ def test_eval_mjx_and_dm_control_agree_within_standard_errors(run, mode, capsys)
     (m1, v1), (m2, v2) = stats.values()
     z = abs(m1 - m2) / np.sqrt(v1 + v2)
     assert z < Z_MAX, f"mode {mode}: MJX {m1:.1f} vs dm-control {m2:.1f}, {z:.1f} standard errors apart"
+
+
+def test_corrupt_newest_checkpoint_falls_back_with_a_warning(run, tmp_path, capsys):
+    """`stmax eval` and `stmax export` on a run whose newest checkpoint is corrupt: one warning line
+    naming it and the one used, the newest valid one evaluated; the compile said on stderr, stdout
+    only the JSON. An explicit --checkpoint of the corrupt one stays an error."""
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    *_, good, bad = sorted((copy / "checkpoints").glob("ckpt_*.msgpack"))
+    bad.write_bytes(b"\x93garbage" * 10)
+    assert cli.main(["eval", str(copy), "--episodes", "2", "--json"]) == 0
+    out, err = capsys.readouterr()
+    r = json.loads(out)  # stdout holds only the JSON
+    assert r["checkpoint"] == str(good) and r["iteration"] == int(good.stem.split("_")[1])
+    warning, compiling, compiled = err.strip().splitlines()
+    assert warning.startswith(f"warning: checkpoint {bad} (") and warning.endswith(
+        f") is unreadable; using {good}")
+    assert compiling == "compiling the evaluation rollout..."
+    assert compiled.startswith("compiled and ran the evaluation rollout in ") and compiled.endswith(" s")
+    assert cli.main(["export", str(copy), "--out", str(tmp_path / "p.npz")]) == 0
+    out, err = capsys.readouterr()
+    assert err.strip().splitlines() == [warning] and f"checkpoint {r['iteration']}," in out
+    it = int(bad.stem.split("_")[1])
+    assert cli.main(["eval", str(copy), "--checkpoint", str(it), "--episodes", "2"]) == 2
+    assert "is corrupt" in _one_line_error(capsys, "eval")
