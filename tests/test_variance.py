@@ -258,3 +258,21 @@ def test_ratio_of_scaled_gradients():
     np.testing.assert_allclose(r["variance_ci"], [4.0, 4.0], rtol=1e-9)
     zero = np.zeros_like(K)  # zero gradients: no signal, an unbounded normalised variance
     assert variance.ratio(K, zero, idx)["normalized_variance"] is None
+
+
+def test_table_header_states_the_source_as_text():
+    """The header's source is words, not a dict's repr."""
+    from stmax_mjx.variance.command import format_source, format_table
+
+    src = {"run_dir": "runs/x", "iterations": [40, 40]}
+    assert format_source(src) == "run runs/x, checkpoint 40"
+    assert format_source({"run_dir": "r", "at_return": 0.5, "iterations": [10, 20],
+                          "returns": [1.25, 2.5], "final_returns": [3.0, 4.0]}) == (
+        "run r, at return 0.5, checkpoint 10/20, return 1.25/2.5, final return 3/4")
+    assert format_source({"initial": True}) == "initial parameters"
+    doc = {"task": "cartpole-swingup", "seeds": 2, "batches": 8, "num_envs": 4, "num_steps": 3,
+           "source": src, "configs": []}
+    header = format_table(doc).splitlines()[0]
+    assert header == ("cartpole-swingup: 2 seed(s) x 8 batches of 4 envs x 3 steps; source: run "
+                      "runs/x, checkpoint 40")
+    assert "{" not in header
