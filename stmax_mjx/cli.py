@@ -281,7 +281,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--recording", metavar="DIR", help="plot a recording of `stmax record` instead")
     p.add_argument("--out", metavar="FILE.png", help="image file (default RUN_DIR/learning_curve.png "
                    "for one run, ./learning_curves.png for several, DIR/rewards.png for a recording)")
-    p.add_argument("--x", choices=["steps", "time"], default="steps", help="x axis: env steps or time")
+    p.add_argument("--x", choices=["steps", "task_steps", "time"], default="steps",
+                   help="x axis: env steps, task steps (env steps plus the tree's: the compute) or "
+                        "wall-clock time")
     p.add_argument("--mode", choices=["mean", "sample", "proposal"], default="mean",
                    help="which of the training-time evaluations to plot")
     p.set_defaults(func=_cmd_plot)
