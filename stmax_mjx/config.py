@@ -95,6 +95,12 @@ class PPOConfig:
     normalize_advantages: bool = True
     """Per-minibatch advantage normalisation (false: the unnormalised PPO objective, whose step size
     follows the reward scale)."""
+    ratio_clip: Literal["parts", "joint"] = "parts"
+    """How a log-probability of several parts (tree.estimator exact: the candidates' and the
+    choice's) is clipped: ``parts`` clips each part's ratio on its own (the joint ratio can then
+    reach (1 + clip_eps)^2, and the K-fold candidate ratio clips far sooner than depth 0's);
+    ``joint`` clips the product of the parts' ratios as one ratio, PPO's trust region on the whole
+    decision as at depth 0. One-part log-probabilities (depth 0, snis) train the same either way."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,6 +158,12 @@ class TreeConfig:
     action: unbiased at every K; its candidate and choice ratios are clipped apart)."""
     leaf: Literal[LEAVES] = "value"
     """Leaf score W: its own learned head, the critic (no policy gradient), or the critic with it."""
+    update_leaf: Literal["current", "acting"] = "current"
+    """Leaf scores of the update's logits: ``current`` scores the stored leaves with the critic
+    being trained, so value updates move the policy's ratio within an iteration; ``acting`` uses the
+    scores stored at acting time (E x T x leaves floats more), so that the ratio moves only with the
+    policy's own parameters (beta, the proposal). Needs leaf: value (the learned head and
+    value_pg's critic are policy parameters, which acting scores would not train)."""
     max_width: int = 0
     """Prune levels wider than this many nodes (0: no pruning)."""
     gaussian_sigma: float = 0.3
@@ -542,15 +554,30 @@ def validate(cfg: Config, check_memory: bool = True) -> None:
             raise ConfigError(f"tree.beta_init: must be > 0, got {t.beta_init}")
         if t.distill_coef < 0:
             raise ConfigError(f"tree.distill_coef: must be >= 0, got {t.distill_coef}")
+        shape = TreeShape(t.shape_branching(), t.behaviour, t.max_width, t.gaussian_sigma,
+                          t.edge_steps)
+        if t.estimator == "exact" and t.leaf != "value" and shape.prunes:
+            raise ConfigError(
+                f"tree.estimator: exact cannot be exact with pruning (tree.max_width={t.max_width}) "
+                f"and tree.leaf={t.leaf}: the survivors' draw depends on the leaf score's policy "
+                "parameters and its probability is not in the estimator; use tree.leaf=value, no "
+                "pruning, or tree.estimator=snis")
+        if t.update_leaf == "acting" and t.leaf != "value":
+            raise ConfigError(
+                f"tree.update_leaf: acting freezes the leaf scores at their acting-time values, so "
+                f"the policy loss could not train tree.leaf={t.leaf}'s parameters; use "
+                "tree.leaf=value or tree.update_leaf=current")
         if check_memory:
             check_tree_memory(cfg)
 
 
 def tree_memory_bytes(cfg: Config) -> int:
     """Bytes the tree adds to one iteration, all seeds: the stored context, E x T x (leaves x
-    (obs + 3) + candidates x (2 A + 2)) float32 values, plus the physics data of the widest level
-    while a tree is expanded (E x max width x one MJX data; with tree.edge_steps > 1 also the K
-    root children after their first control step, kept while the edge is held)."""
+    (obs + 3) + candidates x (2 A + 2)) float32 values (with estimator exact and behaviour proposal
+    at depth >= 2 also inner edges x (A + obs + 1), with update_leaf acting also leaves), plus the
+    physics data of the widest level while a tree is expanded (E x max width x one MJX data; with
+    tree.edge_steps > 1 also the K root children after their first control step, kept while the
+    edge is held)."""
     import jax
 
     import tasks
@@ -559,6 +586,11 @@ def tree_memory_bytes(cfg: Config) -> int:
     obs, act = task.obs_size, task.action_size
     shape = TreeShape(cfg.tree.shape_branching(), max_width=cfg.tree.max_width)
     per_decision = shape.num_leaves * (obs + 3) + shape.num_candidates * (2 * act + 2)
+    t = cfg.tree
+    if t.estimator == "exact" and t.behaviour == "proposal" and t.depth >= 2:
+        per_decision += shape.inner_edges * (act + obs + 1)  # inner edges' u, obs and live flag
+    if t.update_leaf == "acting":
+        per_decision += shape.num_leaves  # the acting-time leaf scores
     widest = max(w * b for w, b in zip((1, *shape.widths()), shape.branching, strict=False))
     # shapes only: tracing the reset costs no physics (an eager reset of cheetah settles 200 steps)
     data = jax.eval_shape(task.reset, jax.random.key(0)).data

@@ -195,6 +195,13 @@ class TreePolicy(BasePolicy):
         # on the flattened (envs x nodes) batch (`tree.flat_batched`).
         self.node_step = flat_batched(jax.vmap(task.step))
         self.estimator = softtreemax.ESTIMATORS[t.estimator]
+        # exact with proposal actions below the root: their densities are part of the record's
+        # log-probability, so the tree keeps each inner edge's pre-squash action and observation.
+        self.store_inner = (t.estimator == "exact" and t.behaviour == "proposal"
+                            and self.shape.depth >= 2)
+        # update_leaf: acting: the record keeps the acting-time leaf scores, which the update's
+        # logits use instead of the critic being trained.
+        self.store_leaf_score = t.update_leaf == "acting"
 
     def init(self, key_actor: jax.Array, key_critic: jax.Array) -> dict[str, Any]:
         params = super().init(key_actor, key_critic)
@@ -233,14 +240,16 @@ class TreePolicy(BasePolicy):
         def one(state, k):
             return expand(self.shape, step, state, k, propose, score, self.cfg.ppo.gamma,
                           self.action_low, self.action_high, self.cfg.ppo.reward_scaling,
-                          return_children)
+                          return_children, self.store_inner)
 
         return jax.vmap(one)(states, jax.random.split(key, states.obs.shape[0]))
 
-    def logits(self, params: dict[str, Any], tree: Tree) -> jax.Array:
-        """SoftTreeMax logits (..., K) of trees whose ``leaf_obs`` are normalised."""
+    def logits(self, params: dict[str, Any], tree: Tree, w: jax.Array | None = None) -> jax.Array:
+        """SoftTreeMax logits (..., K) of trees whose ``leaf_obs`` are normalised; ``w`` (..., L):
+        leaf scores to use instead of `leaf_score` at the leaves (the acting-time ones)."""
         h = self.shape.horizon  # control steps to the leaves: depth x edge steps
-        w = self.leaf_score(params, tree.leaf_obs)
+        if w is None:
+            w = self.leaf_score(params, tree.leaf_obs)
         g = softtreemax.leaf_returns(tree.partial_return, tree.alive, w, self.cfg.ppo.gamma, h)
         return softtreemax.logits(g, tree.leaf_candidate, tree.valid, self.shape.num_candidates,
                                   self.beta(params), self.cfg.ppo.gamma, h, self.cfg.tree.variant)
@@ -251,7 +260,19 @@ class TreePolicy(BasePolicy):
         out = self.expand(params, stats, state, key, children)
         tree, kids = out if children else (out, None)
         tree = tree.replace(leaf_obs=self.normalize(stats, tree.leaf_obs))
+        if tree.inner_obs is not None:
+            tree = tree.replace(inner_obs=self.normalize(stats, tree.inner_obs))
         return tree, self.logits(params, tree), kids
+
+    def inner_log_prob(self, params: dict[str, Any], tree: Tree) -> jax.Array | None:
+        """(...,) summed log-density under the proposal ``params`` of the actions drawn inside the
+        tree at its live nodes (`Tree.inner_u` at the normalised ``inner_obs``); None where the tree
+        keeps none (`store_inner`)."""
+        if tree.inner_u is None:
+            return None
+        mean, std = self.proposal(params, tree.inner_obs)
+        logp = networks.log_prob(tree.inner_u, mean, std, self.action_low, self.action_high)
+        return jnp.sum(jnp.where(tree.inner_live, logp, 0.0), axis=-1)
 
     def act(self, params, stats, obs, state, key, mode="sample") -> Act:
         del obs  # the tree reads each root's observation from its state
@@ -268,9 +289,18 @@ class TreePolicy(BasePolicy):
                   "chosen_candidate": choice, "entropy": softtreemax.entropy(logits),
                   "task_steps": jnp.full(batch, steps, jnp.float32),
                   "physics_steps": jnp.full(batch, steps * self.task.n_substeps, jnp.float32)}
-        logp, _ = self.estimator(logits, tree.log_prob, tree.log_prob, choice)
-        return Act(action=action, record={"tree": tree, "choice": choice, "logits": logits},
-                   log_prob=logp, extras=extras, next_state=nxt)
+        logp, _ = self._estimate(params, tree, logits, tree.log_prob, choice)
+        record = {"tree": tree, "choice": choice, "logits": logits}
+        if self.store_leaf_score:
+            record["leaf_score"] = self.leaf_score(params, tree.leaf_obs)
+        return Act(action=action, record=record, log_prob=logp, extras=extras, next_state=nxt)
+
+    def _estimate(self, params, tree, logits, proposal, choice):
+        """The estimator's log-probability parts, with the inner actions' densities for exact."""
+        if self.store_inner:
+            return self.estimator(logits, proposal, tree.log_prob, choice,
+                                  inner=self.inner_log_prob(params, tree))
+        return self.estimator(logits, proposal, tree.log_prob, choice)
 
     def act_eval(self, params, stats, obs, state, key, which) -> jax.Array:
         """One tree per env, acting by ``train_eval_modes[which]``: the weighted mean, a sample, or
@@ -287,7 +317,8 @@ class TreePolicy(BasePolicy):
         mean, std = self.proposal(params, obs)
         proposal = networks.log_prob(tree.u, mean[:, None], std[:, None], self.action_low,
                                      self.action_high)  # (B, K)
-        logp, dist = self.estimator(self.logits(params, tree), proposal, tree.log_prob, record["choice"])
+        logits = self.logits(params, tree, record["leaf_score"] if self.store_leaf_score else None)
+        logp, dist = self._estimate(params, tree, logits, proposal, record["choice"])
         cand_entropy = jnp.mean(softtreemax.entropy(dist))
         distill = distill_loss(record["logits"], proposal)
         bonus = jnp.zeros((), logp.dtype)

@@ -117,8 +117,9 @@ def loss(policy: BasePolicy, params: dict[str, Any], mb: dict[str, Any], cfg: PP
     ``pg_loss + vf_coef * v_loss - ent_coef * entropy - bonus`` (the bonus is the policy's own).
     A log-probability of P parts, (B, P), gives ``pg_loss`` as the sum of each part's clipped
     surrogate: its gradient at ratio 1 is the whole log-probability's score, while each ratio is
-    kept within the clip range on its own. ``approx_kl`` and ``clip_frac`` are then of the whole
-    ratio (the product of the parts').
+    kept within the clip range on its own (``ppo.ratio_clip: parts``); with ``ratio_clip: joint``
+    the product of the parts' ratios, ``exp(sum of the log-ratio parts)``, is clipped as one ratio.
+    ``approx_kl`` and ``clip_frac`` are of the whole ratio (the product of the parts') either way.
     """
     terms = policy.terms(params, mb["obs"], mb["record"])
     log_ratio = terms.log_prob - mb["log_prob"]
@@ -126,6 +127,9 @@ def loss(policy: BasePolicy, params: dict[str, Any], mb: dict[str, Any], cfg: PP
     adv = mb["advantage"]
     if cfg.normalize_advantages:
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    if log_ratio.ndim > 1 and cfg.ratio_clip == "joint":  # the parts' product as one ratio
+        log_ratio = jnp.sum(log_ratio, axis=-1)
+        ratio = jnp.exp(log_ratio)
     if log_ratio.ndim == 1:
         pg_loss = -jnp.mean(jnp.minimum(ratio * adv,
                                         jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))

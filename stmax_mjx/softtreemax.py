@@ -14,7 +14,8 @@ Acting samples ``k* ~ softmax(l)``. PPO's log-probability of a decision is one o
     log pi(k*|s) = log softmax_k(l_k + log pi_phi(a_k|s) - log pi_phi_old(a_k|s))[k*]
 
 whose correction term is zero at the acting parameters, or ``exact``, the log-probability of the
-K candidates and the choice, ``sum_j log pi_phi(a_j|s) + log softmax(l)[k*]``.
+K candidates (and, behaviour ``proposal`` at depth >= 2, of the actions drawn below them) and the
+choice, ``sum_j log pi_phi(a_j|s) [+ sum_e log pi_phi(a_e|s_e)] + log softmax(l)[k*]``.
 """
 
 from __future__ import annotations
@@ -102,12 +103,18 @@ def snis_log_prob(l, log_prob_new, log_prob_old, choice):
     return log_prob(corrected, choice)[..., None], corrected
 
 
-def exact_log_prob(l, log_prob_new, log_prob_old, choice):
-    """Two parts of the probability of the augmented action (the K i.i.d. candidates and the
-    choice among them): ``sum_j log pi_phi(a_j)`` and ``log softmax(l)[k*]``. Their sum is the
-    exact log-probability of what the policy drew, so its score is unbiased at every K."""
+def exact_log_prob(l, log_prob_new, log_prob_old, choice, inner=None):
+    """Two parts of the probability of the augmented action (the K i.i.d. candidates, the actions
+    drawn below them and the choice among them): ``sum_j log pi_phi(a_j) + inner`` and
+    ``log softmax(l)[k*]``. ``inner`` (batch shape) is the summed log-density of the actions the
+    proposal drew inside the tree (levels 2..d, behaviour ``proposal``; None where their densities
+    do not depend on the parameters). The sum is the exact log-probability of what the policy drew, so
+    its score is unbiased at every K and depth (docs/algorithm.md)."""
     del log_prob_old
-    return jnp.stack([jnp.sum(log_prob_new, axis=-1), log_prob(l, choice)], axis=-1), l
+    candidates = jnp.sum(log_prob_new, axis=-1)
+    if inner is not None:
+        candidates = candidates + inner
+    return jnp.stack([candidates, log_prob(l, choice)], axis=-1), l
 
 
 ESTIMATORS = {"snis": snis_log_prob, "exact": exact_log_prob}

@@ -119,6 +119,22 @@ class TreeShape:
         return total
 
     @property
+    def inner_edges(self) -> int:
+        """Edges of levels 2..d (``edges - K``), pruned nodes' edges included: the actions the
+        behaviour draws below the root candidates."""
+        return self.edges - self.num_candidates
+
+    @property
+    def prunes(self) -> bool:
+        """Some level is wider than ``max_width`` after stepping, so pruning draws its survivors."""
+        n = self.branching[0]
+        for b in self.branching[1:]:
+            if self.max_width and n * b > self.max_width:
+                return True
+            n = min(n * b, self.max_width) if self.max_width else n * b
+        return False
+
+    @property
     def task_steps(self) -> int:
         """Task steps of one expansion: every edge steps its node ``edge_steps`` times."""
         return self.edges * self.edge_steps
@@ -140,6 +156,12 @@ class Tree:
       alive: (L,) the path reached depth d without terminating (the leaf bootstraps).
       leaf_candidate: (L,) int32 index of the leaf's root candidate.
       valid: (L,) bool, no node on the path became non-finite.
+      inner_u, inner_obs, inner_live: only with ``expand(..., inner=True)`` (behaviour
+        ``proposal``; else None): for each of the N = ``TreeShape.inner_edges`` edges of levels 2..d
+        (in level order, pruned nodes' edges included), (N, A) its pre-squash action, (N, D) the
+        observation of the node it was drawn at (raw, like ``leaf_obs``), and (N,) bool whether that
+        node's path was alive and valid (else nothing below the edge reaches the logits or the
+        pruning priorities). What the exact estimator needs to score the inner actions again.
     """
 
     u: jax.Array
@@ -150,6 +172,9 @@ class Tree:
     alive: jax.Array
     leaf_candidate: jax.Array
     valid: jax.Array
+    inner_u: jax.Array | None = None
+    inner_obs: jax.Array | None = None
+    inner_live: jax.Array | None = None
 
 
 # propose(obs (N, D) raw, key) -> (u (N, A), action (N, A), log_prob (N,)): samples of the proposal.
@@ -224,6 +249,7 @@ def expand(
     action_high: jax.Array,
     reward_scale: float = 1.0,
     return_children: bool = False,
+    inner: bool = False,
 ) -> Tree | tuple[Tree, State]:
     """Expand the sampled tree below one root ``State`` (``vmap`` this over envs).
 
@@ -234,8 +260,13 @@ def expand(
     scaling, so that returns and the value leaf are in the same units). ``score`` (the leaf score on
     raw observations) is needed only for pruning. ``return_children``: also return the K states the
     root candidates reached after one control step (the first step of level 1, (K,)), from which the
-    chosen one can be executed without stepping it again.
+    chosen one can be executed without stepping it again. ``inner`` (behaviour ``proposal``): also
+    keep each inner edge's pre-squash action, the observation it was drawn at and whether its path
+    was alive and valid (`Tree.inner_u`, ``inner_obs``, ``inner_live``).
     """
+    if inner and shape.behaviour != "proposal":
+        raise ValueError("inner edges are kept for the proposal behaviour only (the others' "
+                         "densities do not depend on the policy's parameters)")
     K = shape.num_candidates
     m = shape.edge_steps
     keys = jax.random.split(key, 2 * shape.depth + 1)
@@ -251,13 +282,16 @@ def expand(
         ret = ret + held
     origin = jnp.arange(K, dtype=jnp.int32)
     action = cand
+    kept = []  # (u, obs, live) of each inner level, with inner=True
     for level in range(1, shape.depth):
         b = shape.branching[level]
         k_act, k_prune = keys[2 * level - 1], keys[2 * level]
         nodes, ret, alive, valid, origin, action = _repeat((nodes, ret, alive, valid, origin, action), b)
         n = ret.shape[0]
         if shape.behaviour == "proposal":
-            _, action, _ = propose(nodes.obs, k_act)
+            u_inner, action, _ = propose(nodes.obs, k_act)
+            if inner:
+                kept.append((u_inner, nodes.obs, alive & valid))
         elif shape.behaviour == "gaussian":
             half = 0.5 * (action_high - action_low)
             noise = shape.gaussian_sigma * half * jax.random.normal(k_act, action.shape)
@@ -281,4 +315,7 @@ def expand(
                 (nodes, ret, alive, valid, origin, action), keep)
     tree = Tree(u=u, candidates=cand, log_prob=logp, leaf_obs=nodes.obs, partial_return=ret,
                 alive=alive, leaf_candidate=origin, valid=valid)
+    if inner and kept:
+        tree = tree.replace(**{name: jnp.concatenate([k[i] for k in kept], axis=0)
+                               for i, name in enumerate(("inner_u", "inner_obs", "inner_live"))})
     return (tree, children) if return_children else tree
