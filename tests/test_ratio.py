@@ -1,0 +1,166 @@
+"""PPO's ratio with several log-probability parts (``ppo.ratio_clip``) and the leaf scores of the
+update (``tree.update_leaf``), against hand computations in NumPy."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from stmax_mjx import config, policies
+from stmax_mjx.normalize import RunningStats
+from stmax_mjx.policies import Terms
+from stmax_mjx.ppo import loss as ppo_loss
+from tests.probes import ConstantReward
+
+EPS = 0.2
+
+
+class _Parts:
+    """A stand-in policy whose log-probability parts are its parameters (``params["lp"]``)."""
+
+    def terms(self, params, obs, record):
+        z = jnp.zeros((), jnp.float32)
+        return Terms(log_prob=params["lp"], entropy=z, bonus=z, metrics={})
+
+    def value(self, params, obs):
+        return jnp.zeros(obs.shape[0], jnp.float32)
+
+
+def _numpy_pg_loss(log_ratio, adv, mode):
+    def surrogate(r, a):
+        return np.minimum(r * a, np.clip(r, 1 - EPS, 1 + EPS) * a)
+
+    if mode == "joint" or log_ratio.ndim == 1:
+        lr = log_ratio.sum(-1) if log_ratio.ndim == 2 else log_ratio
+        return -np.mean(surrogate(np.exp(lr), adv))
+    return -np.mean(np.sum(surrogate(np.exp(log_ratio), adv[:, None]), axis=-1))
+
+
+@pytest.mark.parametrize("mode", ["parts", "joint"])
+def test_ratio_clip_is_ppos_clipped_objective_of_the_parts_or_their_product(mode):
+    rng = np.random.default_rng(0)
+    B = 64
+    old = rng.normal(size=(B, 2)).astype(np.float32)
+    # log-ratio parts that are inside, between and beyond the clip range, singly and together
+    log_ratio = rng.choice([-0.5, -0.15, -0.05, 0.0, 0.05, 0.12, 0.15, 0.5], size=(B, 2))
+    adv = rng.normal(size=B).astype(np.float32)
+    cfg = config.PPOConfig(clip_eps=EPS, normalize_advantages=False, ratio_clip=mode, vf_coef=0.0,
+                           ent_coef=0.0)
+    mb = {"obs": jnp.zeros((B, 1)), "record": None, "log_prob": jnp.asarray(old),
+          "advantage": jnp.asarray(adv), "target": jnp.zeros(B)}
+    params = {"lp": jnp.asarray(old + log_ratio.astype(np.float32))}
+    _, metrics = jax.jit(lambda p: ppo_loss(_Parts(), p, mb, cfg))(params)
+    lr = np.asarray(params["lp"]) - old  # the float32 log-ratios the loss sees
+    np.testing.assert_allclose(metrics["pg_loss"], _numpy_pg_loss(lr, adv, mode), rtol=1e-5, atol=1e-6)
+    other = _numpy_pg_loss(lr, adv, "joint" if mode == "parts" else "parts")
+    assert abs(float(metrics["pg_loss"]) - other) > 1e-3, "the two modes must differ on these parts"
+    joint = np.exp(lr.sum(-1))  # approx_kl and clip_frac: of the whole ratio in both modes
+    np.testing.assert_allclose(metrics["clip_frac"], np.mean(np.abs(joint - 1) > EPS), atol=1e-6)
+    np.testing.assert_allclose(metrics["approx_kl"], np.mean(joint - 1 - lr.sum(-1)), rtol=1e-4,
+                               atol=1e-6)
+    if mode == "joint":  # one gradient per decision: the joint ratio's, zero where it is clipped
+        g = jax.grad(lambda p: ppo_loss(_Parts(), p, mb, cfg)[1]["pg_loss"])(params)["lp"]
+        r = joint
+        live = ~(((adv > 0) & (r > 1 + EPS)) | ((adv < 0) & (r < 1 - EPS)))
+        want = np.where(live, -adv * r / B, 0.0)
+        np.testing.assert_allclose(g[:, 0], want, rtol=1e-4, atol=1e-7)
+        np.testing.assert_allclose(g[:, 1], want, rtol=1e-4, atol=1e-7)
+
+
+def test_ratio_clip_modes_agree_on_one_part():
+    rng = np.random.default_rng(1)
+    B = 32
+    old = rng.normal(size=B).astype(np.float32)
+    mb = {"obs": jnp.zeros((B, 1)), "record": None, "log_prob": jnp.asarray(old),
+          "advantage": jnp.asarray(rng.normal(size=B), jnp.float32), "target": jnp.zeros(B)}
+    params = {"lp": jnp.asarray(old + rng.normal(0, 0.3, size=B).astype(np.float32))}
+    out = [jax.jit(lambda p, m=m: ppo_loss(_Parts(), p, mb, config.PPOConfig(ratio_clip=m)))(params)
+           for m in ("parts", "joint")]
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), out[0], out[1]))
+
+
+# -- tree.update_leaf --------------------------------------------------------------------------
+
+GAMMA, K, B2 = 0.9, 3, 2
+
+
+class Walk(ConstantReward):
+    """x' = x + a with reward -(x' - 0.3)^2; observation [x, a running sum of x]."""
+
+    def step(self, state, action):
+        x = state.obs[0] + action[0]
+        obs = jnp.stack([x, 0.5 * state.obs[1] + x])
+        return self._state(obs, -((x - 0.3) ** 2), state.step + 1, False,
+                           state.step + 1 >= self.episode_length)
+
+
+def _tree_policy(update_leaf, estimator):
+    cfg = config.from_dict({
+        "ppo": {"gamma": GAMMA, "reward_scaling": 1.0, "normalize_obs": False},
+        "network": {"value_hidden": [8], "policy_hidden": [8]},
+        "tree": {"depth": 2, "branching": [K, B2], "leaf": "value", "estimator": estimator,
+                 "update_leaf": update_leaf, "distill_coef": 0.0},
+    })
+    return policies.TreePolicy(cfg, Walk())
+
+
+def _moved(tree_of_arrays, key, scale=0.5):
+    leaves, treedef = jax.tree.flatten(tree_of_arrays)
+    keys = jax.random.split(key, len(leaves))
+    return treedef.unflatten([x + scale * jax.random.normal(k, x.shape)
+                              for x, k in zip(leaves, keys, strict=True)])
+
+
+@pytest.mark.parametrize("estimator", ["exact", "snis"])
+def test_update_leaf_acting_scores_the_leaves_with_the_acting_critic(estimator):
+    """Under ``acting`` the update's log-probability does not change with the critic's parameters
+    and its choice part is ``log softmax(beta gamma^-H mean (R + gamma^H W_acting))[k*]`` with the
+    current beta, computed here in NumPy; under ``current`` the critic moves it."""
+    out = {}
+    for mode in ("current", "acting"):
+        policy = _tree_policy(mode, estimator)
+        task = policy.task
+        params = policy.init(jax.random.key(0), jax.random.key(1))
+        states = jax.vmap(task.reset)(jax.random.split(jax.random.key(2), 8))
+        stats = RunningStats.create(task.obs_size)
+        act = jax.jit(lambda p, s=states, pol=policy, st=stats: pol.act(p, st, s.obs, s,
+                                                                         jax.random.key(3)))(params)
+        terms = jax.jit(lambda p, pol=policy, a=act, s=states: pol.terms(p, s.obs, a.record).log_prob)
+        moved = {**params, "critic": _moved(params["critic"], jax.random.key(4))}
+        out[mode] = (np.asarray(terms(params)), np.asarray(terms(moved)), act, policy, params, terms)
+    same_cur, moved_cur, act_cur, *_ = out["current"]
+    same, moved, act, policy, params, terms = out["acting"]
+    # the same decisions either way (same keys): only the stored leaf scores differ
+    np.testing.assert_array_equal(act.record["choice"], act_cur.record["choice"])
+    # at the acting parameters the two agree (to the rounding of differently batched critics)
+    np.testing.assert_allclose(same, same_cur, atol=1e-6)
+    assert np.abs(moved_cur - same_cur).max() > 1e-3, "current: the critic moves the ratio"
+    np.testing.assert_array_equal(moved, same)  # acting: it does not
+    assert "leaf_score" not in act_cur.record
+    tree = act.record["tree"]
+    w = np.asarray(act.record["leaf_score"])
+    np.testing.assert_allclose(w, np.asarray(policy.value(params, tree.leaf_obs)), rtol=1e-6)
+    if estimator == "exact":  # the choice part by hand, at a moved beta: beta still trains
+        log_beta = np.float32(0.7)
+        got = np.asarray(terms({**params, "log_beta": jnp.float32(log_beta),
+                                "critic": _moved(params["critic"], jax.random.key(5))}))[:, 1]
+        H = 2
+        G = np.asarray(tree.partial_return) + np.where(np.asarray(tree.alive), GAMMA**H * w, 0.0)
+        lc, valid = np.asarray(tree.leaf_candidate), np.asarray(tree.valid)
+        logits = np.stack([[np.exp(log_beta) * GAMMA**-H * G[e][(lc[e] == k) & valid[e]].mean()
+                            for k in range(K)] for e in range(G.shape[0])])
+        logp = logits - np.log(np.exp(logits).sum(-1, keepdims=True))
+        want = logp[np.arange(G.shape[0]), np.asarray(act.record["choice"])]
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_update_leaf_acting_needs_the_value_leaf():
+    base = {"tree": {"depth": 1, "update_leaf": "acting"}}
+    config.from_dict(config.merge(base, {"tree": {"leaf": "value"}}))
+    for leaf in ("learned", "value_pg"):
+        with pytest.raises(config.ConfigError, match="tree.update_leaf: acting"):
+            config.from_dict(config.merge(base, {"tree": {"leaf": leaf}}))
+    with pytest.raises(config.ConfigError, match="ppo.ratio_clip"):
+        config.from_dict({"ppo": {"ratio_clip": "both"}})
