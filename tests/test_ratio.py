@@ -164,3 +164,25 @@ def test_update_leaf_acting_needs_the_value_leaf():
             config.from_dict(config.merge(base, {"tree": {"leaf": leaf}}))
     with pytest.raises(config.ConfigError, match="ppo.ratio_clip"):
         config.from_dict({"ppo": {"ratio_clip": "both"}})
+
+
+def test_ratio_study_plan_resolves_every_arm(capsys):
+    """`benchmarks/ratio_study.py --plan`: 2 tasks x 6 arms, each a config that validates."""
+    import pathlib
+    import sys
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+    import ratio_study
+
+    ratio_study.main(["--plan", "--out", "/tmp/study"])
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("stmax train")]
+    cmds = ratio_study.commands("/tmp/study")
+    assert len(lines) == len(cmds) == 12
+    seen = set()
+    for c in cmds:
+        sets = c[c.index("--set") + 1:]
+        cfg = config.load(c[2], overrides=sets, preset="cpu")
+        assert cfg.tree.depth == 2 and c[c.index("--seeds") + 1] == "5"
+        seen.add((cfg.task, cfg.tree.estimator, cfg.ppo.ratio_clip, cfg.tree.update_leaf))
+    assert len(seen) == 12
+    assert len(ratio_study.commands("/tmp/study", all_arms=True)) == 16
