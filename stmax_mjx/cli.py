@@ -31,14 +31,26 @@ def _cmd_train(args: argparse.Namespace) -> int:
     import pathlib
     import time
 
-    from stmax_mjx import config, runs, sharding, train, variance
+    import yaml
 
+    from stmax_mjx import config, distributed, runs, sharding, train, variance
+
+    several = args.distributed or any(v is not None for v in (args.coordinator, args.num_processes,
+                                                                 args.process_id))
+    if several:  # before anything creates JAX's backend
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id,
+                               auto=args.distributed == "auto", timeout=args.distributed_timeout)
+    main = distributed.is_main()
     if args.resume:
         if args.task or args.config or args.set or args.seeds or args.out:
             raise UsageError("--resume DIR continues a run with its own config: give no TASK, "
                              "--config, --set, --seeds or --out")
         out = pathlib.Path(args.resume)
-        cfg = runs.load_run_config(out)
+        if distributed.process_count() > 1:  # process 0 reads it (train.train reads it so too)
+            cfg = config.from_run_dict(yaml.safe_load(distributed.from_main(
+                lambda: config.dump(runs.load_run_config(out)))))
+        else:
+            cfg = runs.load_run_config(out)
         if args.devices is not None:
             cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, devices=args.devices))
     else:
@@ -58,12 +70,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
         out = pathlib.Path(args.out) if args.out else pathlib.Path("runs") / f"{cfg.task}-{stamp}"
     n = sharding.resolve(cfg)
     rounded = config.rounding_note(cfg)
-    if rounded and not args.resume:
+    if rounded and not args.resume and main:
         print(rounded, file=sys.stderr)
-    where = runs.default_preset() + (f" x {n} devices" if n > 1 else "")
-    print(f"stmax train {cfg.task}: {cfg.train.num_seeds} seed(s) x {cfg.env.num_envs} envs, "
-          f"{cfg.num_iterations} iterations of {cfg.batch_size} env steps, tree depth "
-          f"{cfg.tree.depth}, on {where} -> {out}", file=sys.stderr)
+    procs = distributed.process_count()
+    where = runs.default_preset() + (f" x {n} devices" if n > 1 else "") + (
+        f" of {procs} processes" if procs > 1 else "")
+    if main:
+        print(f"stmax train {cfg.task}: {cfg.train.num_seeds} seed(s) x {cfg.env.num_envs} envs, "
+              f"{cfg.num_iterations} iterations of {cfg.batch_size} env steps, tree depth "
+              f"{cfg.tree.depth}, on {where} -> {out}", file=sys.stderr)
     summary = train.train(cfg, out, force=args.force, progress=not args.no_progress,
                           resume=bool(args.resume),
                           devices=cfg.train.devices if args.resume else None,
@@ -72,7 +87,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     line = f"done: {summary['env_steps_per_seed']} env steps per seed in {summary['wall_time_s']:.0f} s"
     if final:
         line += f"; eval return (deterministic) {final['return_mean']:.1f} +- {final['return_std']:.1f}"
-    print(line + f"; results in {out}", file=sys.stderr)
+    if main:
+        print(line + f"; results in {out}", file=sys.stderr)
     return 0
 
 
@@ -236,6 +252,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=["auto", "cpu", "gpu", "none"], default="auto",
                    help="size preset from the config files (auto: gpu if JAX sees one, else cpu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g = p.add_argument_group("several processes (hosts), with jax.distributed: docs/distributed.md")
+    g.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="address of process 0, where it serves JAX's coordination service (every "
+                        "process gives the same)")
+    g.add_argument("--num-processes", type=int, metavar="N", help="processes of the run")
+    g.add_argument("--process-id", type=int, metavar="I", help="this process, 0..N-1 (0 writes the "
+                   "run directory)")
+    g.add_argument("--distributed", choices=["auto"],
+                   help="auto: the coordinator, N and I from the cluster's environment (SLURM's "
+                        "srun, Open MPI, Kubernetes; JAX's cluster detection)")
+    g.add_argument("--distributed-timeout", type=float, default=120, metavar="S",
+                   help="seconds to wait for every process to join (then exit 2) and after which a "
+                        "process that stopped sending heartbeats ends the others (default 120)")
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("eval", help="evaluate a trained policy: returns of full episodes")

@@ -1,4 +1,4 @@
-"""Data-parallel training over the devices of one host, with `jax.sharding`.
+"""Data-parallel training over the devices of one host (or of several processes), with `jax.sharding`.
 
 A 1-D mesh of N devices (axis ``devices``) splits one batch axis of the training state:
 
@@ -22,6 +22,10 @@ floating-point sums.
 
 Checkpoints hold host arrays of the whole state (`stmax_mjx.checkpoint`), the same for every N: a
 run resumes on any device count that divides its seeds or its envs.
+
+Over several processes (`stmax_mjx.distributed`) the mesh spans ``train.devices / P`` devices of
+each of the P processes (`mesh_devices`), split by the same rules; each process holds and steps
+its own shards only.
 
 With N = 1 nothing here is used: the functions compile exactly as without this module.
 """
@@ -54,6 +58,11 @@ def resolve(cfg: Any, visible: int | None = None) -> int:
     if asked > visible:
         raise DeviceError(f"train.devices={asked}, but JAX sees only {visible} "
                           f"{jax.default_backend()} device(s); use at most --devices {visible}")
+    procs = jax.process_count()
+    if procs > 1 and (n % procs or n // procs > jax.local_device_count()):
+        raise DeviceError(f"train.devices={n} over {procs} processes: give a multiple of {procs} "
+                          f"(each process trains on train.devices / {procs} of its "
+                          f"{jax.local_device_count()} devices; 0: every device of every process)")
     envs, seeds = cfg.env.num_envs, cfg.train.num_seeds
     if envs % n and seeds % n:
         how = f"train.devices={n}" if asked else f"the {n} visible devices (train.devices=0: all)"
@@ -70,13 +79,23 @@ def axis_of(cfg: Any, n: int) -> str:
     return "seeds" if cfg.train.num_seeds % n == 0 else "envs"
 
 
+def mesh_devices(n: int) -> list[Any]:
+    """The ``n`` devices of the mesh: the first n; over P processes (`stmax_mjx.distributed`), the
+    first n / P of each process, process by process."""
+    procs = jax.process_count()
+    if procs == 1:
+        return jax.devices()[:n]
+    return [d for p in range(procs)
+            for d in [d for d in jax.devices() if d.process_index == p][:n // procs]]
+
+
 class Sharder:
     """Shardings of the training state over the first ``n`` devices, split on ``axis``
     (`axis_of`)."""
 
     def __init__(self, n: int, axis: str):
         self.n, self.axis = n, axis
-        self.mesh = Mesh(np.array(jax.devices()[:n]), (AXIS,))
+        self.mesh = Mesh(np.array(mesh_devices(n)), (AXIS,))
         self.replicated = NamedSharding(self.mesh, PartitionSpec())
         self.seeds = NamedSharding(self.mesh, PartitionSpec(AXIS)) if axis == "seeds" else self.replicated
 

@@ -29,8 +29,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+import yaml
 
-from stmax_mjx import checkpoint, config, runtime, sharding
+from stmax_mjx import checkpoint, config, distributed, runtime, sharding
 from stmax_mjx.ppo import PPO, TrainState
 from stmax_mjx.progress import CompileStatus
 from stmax_mjx.runs import (  # noqa: F401  (re-exported: their home was this module)
@@ -69,8 +70,12 @@ class Trainer:
         # Over N > 1 devices: the state's shardings (`stmax_mjx.sharding`), pinned on the inputs and
         # outputs of the jitted functions; on one device no sharding at all.
         self.devices = sharding.resolve(cfg)
+        # Over several processes (`stmax_mjx.distributed`) inputs are built as global arrays, each
+        # process putting its own shards (`place`, `keys`); in one process JAX places them.
+        self.processes = jax.process_count()
         jit_init, jit_step, jit_eval = {}, {}, {}
         self.state_shardings = None
+        self.key_shardings = None
         self.sharded_axis = None
         if self.devices > 1:
             self.sharded_axis = sharding.axis_of(cfg, self.devices)
@@ -79,6 +84,7 @@ class Trainer:
                 self.ppo.shard_envs = sharder.constrain
             self.state_shardings = sh = sharder.state(template(cfg))
             rep, seeds = sharder.replicated, sharder.seeds
+            self.key_shardings = seeds
             jit_init = {"in_shardings": (seeds,), "out_shardings": sh}
             jit_step = {"in_shardings": (sh,), "out_shardings": (sh, rep)}
             jit_eval = {"in_shardings": (sh, seeds), "out_shardings": rep}
@@ -124,7 +130,16 @@ class Trainer:
 
     def place(self, ts: TrainState) -> TrainState:
         """A state from a checkpoint (host arrays, whole) onto this trainer's devices."""
+        if self.processes > 1:
+            return distributed.place(ts, self.state_shardings, self.template())
         return ts if self.state_shardings is None else jax.device_put(ts, self.state_shardings)
+
+    def keys(self, keys: jax.Array) -> jax.Array:
+        """Per-seed keys (`seed_keys`, `eval_keys`) as the input of `init` or `evaluate`: as they
+        are in one process, a global array of the seed sharding over several."""
+        if self.processes == 1:
+            return keys
+        return distributed.place(keys, self.key_shardings, keys)
 
     def run_iteration(self, ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
         """`iteration`, through the background compile if one was started."""
@@ -135,7 +150,10 @@ class Trainer:
         """``{mode: returns (seeds, eval.num_envs)}`` for the policy's ``train_eval_modes``;
         ``keys``: one per seed, `eval_keys` of the run's config."""
         f = self._compiled.get("evaluate")
+        keys = self.keys(keys)
         out = f.result()(ts, keys) if f is not None else self._evaluate(ts, keys)
+        if self.processes > 1:
+            out = distributed.fetch({m: out[m] for m in self.ppo.policy.train_eval_modes})
         return {m: np.asarray(out[m]) for m in self.ppo.policy.train_eval_modes}
 
     @classmethod
@@ -273,29 +291,55 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
     rows are written (and a warning says so). On resume ``cfg`` is the run's own (the hooks see it
     in ``call.cfg``).
     Returns the summary (also written to ``summary.json`` when the run completes).
+
+    In a multi-process run (`stmax_mjx.distributed.initialize` first) every process calls it with
+    the same arguments; only process 0 reads or writes ``out`` (the others may pass any path), and
+    every process returns the summary.
     """
     out = pathlib.Path(out)
+    processes, main = jax.process_count(), distributed.is_main()
     if resume:
-        cfg = load_run_config(out)
+        if processes == 1:
+            cfg = load_run_config(out)
+        else:  # process 0 reads it
+            cfg = config.from_run_dict(yaml.safe_load(distributed.from_main(
+                lambda: config.dump(load_run_config(out)))))
         if devices is not None:
             cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, devices=devices))
     n_devices = sharding.resolve(cfg)  # before anything is written or compiled
+    distributed.check_same(cfg)  # every process the same config, code and JAX (several processes)
+    if processes > 1 and hooks:
+        raise distributed.DistributedError("training hooks (e.g. train.variance_every) run in one "
+                                           "process only; set train.variance_every=0")
     if not resume:
-        prepare_run_dir(out, force)
-        (out / "config.yaml").write_text(config.dump(cfg))
+        def prepare() -> None:
+            prepare_run_dir(out, force)
+            (out / "config.yaml").write_text(config.dump(cfg))
+
+        distributed.from_main(prepare)
     trainer = Trainer.for_config(cfg)
     compiling = trainer.compile_in_background(evaluate=bool(cfg.eval.every))  # every=0: no evaluation
-    log = MetricsLog(out)
+    log = MetricsLog(out) if main else _NoLog()
     ckpt_dir = out / "checkpoints"
     meta = {"task": cfg.task, "num_seeds": cfg.train.num_seeds, "num_envs": cfg.env.num_envs}
     t0 = time.perf_counter()
     if resume:
-        path = checkpoint.find_readable(ckpt_dir)  # the newest that reads (a warning names others)
-        ts, ck_meta = checkpoint.load(path, trainer.template(), expect=meta)
+        loaded: dict[str, Any] = {}
+
+        def read() -> dict[str, Any]:
+            path = checkpoint.find_readable(ckpt_dir)  # the newest that reads (a warning names others)
+            loaded["ts"], ck_meta = checkpoint.load(path, trainer.template(), expect=meta)
+            return {"meta": ck_meta, "name": path.name}
+
+        got = distributed.from_main(read)  # process 0 reads, the others get its state
+        ck_meta, ts = got["meta"], loaded.get("ts")
+        if processes > 1:
+            ts = distributed.broadcast(ts, trainer.template())
         ts = trainer.place(ts)
         start = int(ck_meta["iteration"])
-        print(f"resuming from iteration {start} ({start * cfg.batch_size} env steps per seed, "
-              f"{path.name})", file=sys.stderr)
+        if main:
+            print(f"resuming from iteration {start} ({start * cfg.batch_size} env steps per seed, "
+                  f"{got['name']})", file=sys.stderr)
         log.truncate(start)  # the records after the checkpoint actually used
         prior_time = float(ck_meta.get("time", 0.0))
     else:
@@ -310,13 +354,13 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
     # the executed step is its chosen child's). Logged as ``task_steps`` beside ``env_steps``: the
     # compute of a run, in task steps per seed (evaluation's steps are not counted).
     task_steps_per_env_step = trainer.ppo.policy.training_task_steps_per_decision
-    bar = _progress(progress, n_iter * steps_per_iter, start * steps_per_iter, cfg.task)
+    bar = _progress(progress and main, n_iter * steps_per_iter, start * steps_per_iter, cfg.task)
     # until the first call returns: "compiling N s" on the bar, or a line before and after
     status = (CompileStatus("the training iteration" + (" and the evaluation" if cfg.eval.every
                                                          else ""), bar).start()
-              if compiling and start < end else None)
+              if compiling and start < end and main else None)
     if not resume:
-        ts = trainer.init(seed_keys(cfg))  # compiles init while the other two compile
+        ts = trainer.init(trainer.keys(seed_keys(cfg)))  # compiles init while the other two compile
     last_eval: float | None = None
     compile_time = None
     steady_time = 0.0
@@ -329,7 +373,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
     def finish(it: int, metrics: dict[str, jax.Array]) -> list[dict[str, Any]]:
         """Log the call that ended with iteration ``it``; returns its records."""
         nonlocal compile_time, steady_time, t_mark
-        fetched = jax.device_get(metrics)
+        fetched = jax.device_get(metrics) if processes == 1 else distributed.fetch(metrics)
         now = time.perf_counter()
         if status is not None:
             status.stop()
@@ -387,7 +431,13 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
             for hook in hooks:
                 for r in hook(call) or ():
                     log.write(_hook_record(r, call))
-        if do_ckpt:
+        if do_ckpt and processes > 1:  # whole host arrays, gathered by every process
+            whole = distributed.gather(ts)
+            if main:
+                checkpoint.save(ckpt_dir, it, whole, {**meta, "env_steps": env_steps,
+                                                      "time": prior_time + time.perf_counter() - t0},
+                                keep=cfg.train.keep_checkpoints)
+        elif do_ckpt:
             checkpoint.save(ckpt_dir, it, ts, {**meta, "env_steps": env_steps,
                                                "time": prior_time + time.perf_counter() - t0},
                             keep=cfg.train.keep_checkpoints)
@@ -408,17 +458,27 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
         "steps_per_s": (done_iters - k) * steps_per_iter * cfg.train.num_seeds / steady_time
         if done_iters > k and steady_time > 0 else None,
         "task_steps_per_decision": trainer.ppo.policy.training_task_steps_per_decision,
-        "device": jax.devices()[0].device_kind, "devices": n_devices,
+        "device": jax.devices()[0].device_kind, "processes": processes, "devices": n_devices,
         "sharded_axis": trainer.sharded_axis,
         "peak_device_bytes": device_peak_bytes(),
         "complete": end == n_iter,
     }
-    evals = [r for r in read_metrics(out) if r["kind"] == "eval"]
+    evals = [r for r in read_metrics(out) if r["kind"] == "eval"] if main else []
     if evals:
         summary["final_eval"] = {r["mode"]: r for r in evals if r["iteration"] == evals[-1]["iteration"]}
-    if end == n_iter:
+    if end == n_iter and main:
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+class _NoLog:
+    """The metrics log of a process other than process 0 (it writes nothing)."""
+
+    def write(self, record: dict[str, Any]) -> None:
+        pass
+
+    def truncate(self, iteration: int) -> None:
+        pass
 
 
 def _progress(enabled: bool, total: int, initial: int, desc: str):

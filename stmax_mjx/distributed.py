@@ -1,0 +1,278 @@
+"""Training across processes (hosts) with JAX's multi-controller runtime, `jax.distributed`.
+
+Every process runs the same ``stmax train`` (started by SLURM's ``srun``, Kubernetes, or an ``ssh``
+loop: no launcher of ours) and calls `initialize` before JAX creates its backend. JAX then sees the
+devices of every process (``jax.devices()``); the training mesh spans ``train.devices`` of them,
+the same number from each process (`stmax_mjx.sharding`), split by today's rules (the seeds where
+they divide, else the envs). Each process steps only its own shard; the jitted functions are those
+of one process with several devices, their collectives now crossing processes (NCCL on GPUs, gloo
+on CPUs).
+
+Only process 0 (`is_main`) touches the run directory: it writes config.yaml, metrics.jsonl, the
+checkpoints and summary.json, and on resume it reads the config and the checkpoint, which it sends
+to the others (`from_main`, `broadcast`). A checkpoint holds whole host arrays gathered from every
+process (`gather`): it is the checkpoint of one process, so a run resumes on any number of
+processes and devices.
+
+Faults end every process with one line:
+
+* a coordinator that cannot be reached, or processes that do not all join within
+  ``timeout`` seconds: a watchdog thread prints ``stmax train: error: ...`` and exits with code 2
+  before JAX's own connection deadline (set later) aborts the process with a stack trace;
+* processes whose code, JAX version or resolved config differ (`check_same`, right after
+  initialize, before anything is written or compiled): every process raises `DistributedError`;
+* a process that dies mid-run: JAX's coordination service stops hearing its heartbeats and, after
+  ``timeout`` seconds, ends every other process with its own fatal line (``Terminating process
+  because the JAX distributed service detected fatal errors ... stopped sending heartbeats``).
+  Checkpoints are written atomically (`stmax_mjx.checkpoint.save`): none is ever half-written.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pathlib
+import sys
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from stmax_mjx.config import ConfigError
+
+DEFAULT_TIMEOUT = 120  # seconds: joining, heartbeats, shutdown
+JOIN_EXIT_CODE = 2
+
+
+class DistributedError(ConfigError):
+    """The processes of a multi-process run cannot train together (mismatch, bad arguments)."""
+
+
+def process_count() -> int:
+    import jax
+
+    return jax.process_count()
+
+
+def is_main() -> bool:
+    """Whether this process writes the run directory (process 0; always true in one process)."""
+    import jax
+
+    return jax.process_index() == 0
+
+
+def initialize(coordinator: str | None = None, num_processes: int | None = None,
+               process_id: int | None = None, auto: bool = False,
+               timeout: float = DEFAULT_TIMEOUT) -> None:
+    """Join a multi-process run (`jax.distributed.initialize`), before anything creates JAX's backend.
+
+    Either ``coordinator`` (``HOST:PORT`` of process 0), ``num_processes`` and ``process_id``, or
+    ``auto``: JAX's cluster detection (SLURM, Open MPI, Kubernetes, Cloud TPU) from the
+    environment. ``timeout``: seconds to wait for every process to join (then one line on stderr
+    and exit code 2, from every process that waits), and the heartbeat and shutdown timeouts."""
+    import jax
+    from jax._src import xla_bridge
+
+    given = (coordinator, num_processes, process_id)
+    if auto and any(v is not None for v in given):
+        raise DistributedError("--distributed auto detects the coordinator, process count and id "
+                               "from the cluster: give none of --coordinator, --num-processes, "
+                               "--process-id with it")
+    if not auto and None in given:
+        raise DistributedError("a multi-process run needs all of --coordinator HOST:PORT, "
+                               "--num-processes N and --process-id I (or --distributed auto)")
+    if not auto:
+        if num_processes < 1 or not 0 <= process_id < num_processes:
+            raise DistributedError(f"--process-id {process_id} must be in 0..{num_processes - 1} "
+                                   f"(--num-processes {num_processes})")
+        if ":" not in coordinator:
+            raise DistributedError(f"--coordinator {coordinator}: give HOST:PORT")
+    if timeout <= 0:
+        raise DistributedError(f"--distributed-timeout {timeout}: must be > 0 seconds")
+    if xla_bridge.backends_are_initialized():
+        raise DistributedError("jax.distributed must be initialised before JAX creates its backend "
+                               "(call stmax_mjx.distributed.initialize first)")
+    # CPU collectives across processes (JAX's default since 0.5; explicit for older versions; GPUs
+    # use NCCL whatever this says)
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    who = ("(cluster auto-detection)" if auto else
+           f"at {coordinator} (process {process_id} of {num_processes})")
+
+    def give_up() -> None:
+        print(f"stmax train: error: the multi-process run {who} did not start within {timeout:g} s: "
+              "the coordinator (process 0) is unreachable from here, or not every process was "
+              "started", file=sys.stderr, flush=True)
+        os._exit(JOIN_EXIT_CODE)
+
+    watchdog = threading.Timer(timeout, give_up)
+    watchdog.daemon = True
+    watchdog.start()
+    try:
+        kwargs: dict[str, Any] = {} if auto else {
+            "coordinator_address": coordinator, "num_processes": num_processes,
+            "process_id": process_id}
+        # JAX's own deadline later than the watchdog's: its expiry aborts with a stack trace
+        jax.distributed.initialize(**kwargs, initialization_timeout=int(timeout) + 60,
+                                   heartbeat_timeout_seconds=max(int(timeout), 1),
+                                   shutdown_timeout_seconds=max(int(timeout), 1))
+    except (ValueError, TypeError, RuntimeError) as e:  # e.g. auto-detection found no cluster
+        raise DistributedError(f"jax.distributed.initialize {who}: {e}") from None
+    finally:
+        watchdog.cancel()
+    # Uncommitted arrays (MJX's model data, `jnp.asarray`) go to this process's first device, not
+    # to the first device of the run (process 0's, which this process cannot address).
+    jax.config.update("jax_default_device", jax.local_devices()[0])
+
+
+def _code_digest() -> str:
+    """A digest of this checkout's Python sources (stmax_mjx/ and tasks/)."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for pkg in ("stmax_mjx", "tasks"):
+        for path in sorted((root / pkg).rglob("*.py")):
+            h.update(str(path.relative_to(root)).encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+def fingerprint(cfg: Any) -> dict[str, str]:
+    """What must be equal on every process: the resolved config, the JAX version, the code."""
+    import jax
+
+    from stmax_mjx import config
+
+    return {"config": hashlib.sha256(config.dump(cfg).encode()).hexdigest(),
+            "JAX version": jax.__version__, "code": _code_digest()}
+
+
+def check_same(cfg: Any) -> None:
+    """Raise `DistributedError`, in every process alike, where the processes' `fingerprint`s
+    differ (one tiny allgather; nothing in one process)."""
+    if process_count() == 1:
+        return
+    from jax.experimental import multihost_utils
+
+    mine = fingerprint(cfg)
+    digest = np.frombuffer(b"".join(hashlib.sha256(v.encode()).digest() for v in mine.values()),
+                           np.uint8).astype(np.int32)
+    every = np.asarray(multihost_utils.process_allgather(digest)).reshape(-1, len(mine), 32)
+    for j, what in enumerate(mine):
+        differ = [p for p in range(every.shape[0]) if not np.array_equal(every[p, j], every[0, j])]
+        if differ:
+            hint = {"config": "start every process with the same task, --config, --set, --seeds "
+                              "and --devices",
+                    "JAX version": "install the same jax and jaxlib on every host",
+                    "code": "check out the same commit of stmax-mjx on every host"}[what]
+            raise DistributedError(f"the {what} of process{'es' if len(differ) > 1 else ''} "
+                                   f"{', '.join(map(str, differ))} differs from process 0's "
+                                   f"(this is process {_index()} of {every.shape[0]}): {hint}")
+
+
+def _index() -> int:
+    import jax
+
+    return jax.process_index()
+
+
+def broadcast_text(text: str | None) -> str:
+    """Process 0's ``text`` in every process (the others pass None)."""
+    from jax.experimental import multihost_utils
+
+    data = np.frombuffer((text or "").encode(), np.uint8) if is_main() else np.zeros(0, np.uint8)
+    n = int(multihost_utils.broadcast_one_to_all(np.int32(data.size)))
+    buf = np.zeros(n, np.int32)
+    if is_main():
+        buf[:] = data
+    out = np.asarray(multihost_utils.broadcast_one_to_all(buf)).astype(np.uint8)
+    return out.tobytes().decode()
+
+
+_ERRORS: dict[str, type[Exception]] = {}
+
+
+def from_main(fn: Callable[[], Any]) -> Any:
+    """``fn()`` run by process 0 alone (it reads or writes the run directory), its JSON-ready
+    result sent to every process; an error it raises (a `ConfigError`, `RunError` or
+    `CheckpointError`) is raised in every process. In one process: ``fn()``."""
+    if process_count() == 1:
+        return fn()
+    from stmax_mjx.checkpoint import CheckpointError
+    from stmax_mjx.runs import RunError
+
+    kinds = {c.__name__: c for c in (ConfigError, DistributedError, RunError, CheckpointError)}
+    text = None
+    if is_main():
+        try:
+            text = json.dumps({"value": fn()})
+        except tuple(kinds.values()) as e:
+            text = json.dumps({"error": type(e).__name__, "message": str(e)})
+    got = json.loads(broadcast_text(text))
+    if "error" in got:
+        raise kinds.get(got["error"], DistributedError)(got["message"])
+    return got["value"]
+
+
+def _host(leaf: Any) -> Any:
+    import jax
+
+    if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+        leaf = jax.random.key_data(leaf)
+    return leaf
+
+
+def gather(tree: Any) -> Any:
+    """Whole host arrays of a state sharded over every process (keys as their key data; every
+    process calls it, each gets the whole state)."""
+    import jax
+    from jax.experimental import multihost_utils
+
+    return jax.tree.map(lambda x: np.asarray(multihost_utils.process_allgather(_host(x), tiled=True)),
+                        tree)
+
+
+def broadcast(tree: Any, template: Any) -> Any:
+    """Process 0's host state ``tree`` (from a checkpoint) in every process; the others pass None
+    and get arrays of ``template``'s structure (keys as key data: `place` wraps them)."""
+    import jax
+    from jax.experimental import multihost_utils
+
+    if is_main():
+        host = jax.tree.map(lambda x: np.asarray(_host(x)), tree)
+    else:
+        host = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype),
+                            jax.tree.map(lambda t: jax.eval_shape(_host, t), template))
+    return jax.tree.map(np.asarray, multihost_utils.broadcast_one_to_all(host))
+
+
+def place(tree: Any, shardings: Any, template: Any) -> Any:
+    """Global arrays of the whole host ``tree`` (every process holds it) with ``shardings``: each
+    process puts only its own shards on its devices. Leaves that ``template`` types as keys (given
+    as key data or keys) are wrapped back into keys."""
+    import jax
+
+    def one(x, sharding, ref):
+        is_key = jax.dtypes.issubdtype(ref.dtype, jax.dtypes.prng_key)
+        host = np.asarray(_host(x) if hasattr(x, "dtype") and jax.dtypes.issubdtype(
+            x.dtype, jax.dtypes.prng_key) else x)
+        arr = jax.make_array_from_callback(host.shape, sharding, lambda idx: host[idx])
+        return jax.random.wrap_key_data(arr) if is_key else arr  # the default impl (checkpoint.load)
+
+    return jax.tree.map(one, tree, shardings, template)
+
+
+def fetch(tree: Any) -> Any:
+    """Host copies of replicated outputs (metrics, evaluation returns): each process reads its own
+    replica, with no communication (`jax.device_get` of a global array of several processes
+    fails)."""
+    import jax
+
+    def one(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            if not x.is_fully_replicated:
+                raise ValueError(f"fetch: an output of sharding {x.sharding} is not replicated")
+            return np.asarray(x.addressable_data(0))
+        return np.asarray(x)
+
+    return jax.tree.map(one, tree)

@@ -1,0 +1,73 @@
+"""Training runs of several processes on localhost, for tests/test_distributed.py (each a child
+process: the device count and `jax.distributed` must be set before JAX creates its backend).
+
+    python -m tests.distributed_runs ref OUT_DIR             # 1 process, 4 simulated CPU devices
+    python -m tests.distributed_runs mp OUT_DIR PORT PID     # process PID of 2, 2 devices each
+    python -m tests.distributed_runs resume OUT_DIR NAME     # 1 process, 4 devices: resume NAME
+
+Runs (cartpole-balance, tests/multidevice_runs.py's tiny config, 2 seeds x 8 envs on 4 devices:
+the envs split; 4 iterations, checkpoints every 2):
+
+* ``ref``: ``ref`` (evaluated every 2 iterations) and ``c`` (not evaluated, 2 iterations);
+* ``mp``: ``a`` as ``ref``; ``b`` as ``c``; then ``c`` resumed to the end (1 process -> 2);
+* ``resume``: ``b`` resumed to the end (2 processes -> 1).
+
+Process 1 is given the run directories under ``OUT_DIR/p1-never/`` (it must write nothing: the test
+checks that folder never exists). Each process writes ``OUT_DIR/<mode>-<pid>.json``: the summaries.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import sys
+
+from tests.multidevice_runs import _FLAGS as _FLAGS4
+from tests.multidevice_runs import DEPTH0, NO_EVAL
+
+REF = [*DEPTH0, "train.devices=4"]
+SHORT = [*NO_EVAL, "train.devices=4"]
+
+
+def main(argv: list[str]) -> None:
+    mode, out = argv[0], pathlib.Path(argv[1])
+    flags = _FLAGS4 if mode != "mp" else _FLAGS4.replace("device_count=4", "device_count=2")
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()
+    import jax
+
+    cache = os.environ.get("STMAX_TEST_JAX_CACHE")
+    if cache:
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    from stmax_mjx import config, distributed, runtime
+
+    runtime.setup()
+    pid = 0
+    if mode == "mp":
+        port, pid = argv[2], int(argv[3])
+        distributed.initialize(f"localhost:{port}", 2, pid, timeout=60)
+        assert jax.process_count() == 2 and jax.local_device_count() == 2, jax.devices()
+    from stmax_mjx import train
+
+    where = out if pid == 0 else out / "p1-never"
+
+    def load(overrides):
+        return config.load("cartpole-balance", overrides=overrides, preset="none")
+
+    report = {}
+    if mode == "ref":
+        report["ref"] = train.train(load(REF), where / "ref", progress=False)
+        report["c"] = train.train(load(SHORT), where / "c", progress=False, stop_after=2)
+    elif mode == "mp":
+        report["a"] = train.train(load(REF), where / "a", progress=False)
+        report["b"] = train.train(load(SHORT), where / "b", progress=False, stop_after=2)
+        report["c"] = train.train(None, where / "c", progress=False, resume=True)
+    elif mode == "resume":
+        report[argv[2]] = train.train(None, where / argv[2], progress=False, resume=True)
+    (out / f"{mode}-{pid}.json").write_text(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
