@@ -215,7 +215,7 @@ class Task:
             # about on every compile; the model is dm-control's as it is.
             warnings.filterwarnings("ignore", "compiler attribute 'settotalmass'", UserWarning)
             self.mj_model = spec.compile()
-        self.model = mjx.put_model(self.mj_model, impl="jax")
+        self.model = mjx.put_model(self.mj_model, impl="jax", device=jax.local_devices()[0])
         timestep = float(self.mj_model.opt.timestep)
         control_timestep = self.control_timestep or timestep
         self.n_substeps = int(round(control_timestep / timestep))
@@ -232,7 +232,7 @@ class Task:
         self.action_low = np.where(limited, ctrlrange[:, 0], -np.inf).astype(np.float32)
         self.action_high = np.where(limited, ctrlrange[:, 1], np.inf).astype(np.float32)
         self.action_size = int(self.mj_model.nu)
-        self._data0 = mjx.make_data(self.model)
+        self._data0 = mjx.make_data(self.model, device=jax.local_devices()[0])
         self.setup()
         dummy = self.get_observation(self._data0, self.default_aux())
         self.observation_spec = {k: int(np.size(v)) for k, v in dummy.items()}
