@@ -311,3 +311,19 @@ def test_exact_refuses_pruning_whose_priorities_have_policy_parameters():
     config.from_dict(config.merge(base, {"tree": {"leaf": "value"}}))  # stop-gradient critic
     config.from_dict(config.merge(base, {"tree": {"leaf": "learned", "max_width": 8}}))  # no pruning
     config.from_dict(config.merge(base, {"tree": {"leaf": "learned", "estimator": "snis"}}))
+
+
+def test_tree_memory_counts_the_inner_edges_and_the_acting_leaf_scores():
+    import tasks
+
+    base = {"env": {"num_envs": 8}, "ppo": {"num_steps": 4, "num_minibatches": 1},
+            "tree": {"depth": 2, "branching": [4, 3], "max_width": 8}}
+
+    def mem(**tree):
+        return config.tree_memory_bytes(config.from_dict(config.merge(base, {"tree": tree})))
+
+    task = tasks.load(config.Config().task)
+    E_T, inner, leaves = 8 * 4, 4 * 3, 8  # level 2's 12 edges are drawn before pruning to 8
+    assert mem(estimator="exact") - mem() == 4 * E_T * inner * (task.action_size + task.obs_size + 1)
+    assert mem(estimator="exact", behaviour="gaussian") == mem()  # no density to store
+    assert mem(update_leaf="acting") - mem() == 4 * E_T * leaves
