@@ -175,7 +175,10 @@ class TreePolicy(BasePolicy):
         log softmax_k(l_k + log pi_phi(a_k|s) - log pi_phi_old(a_k|s))[k*]
 
     with l the SoftTreeMax logits of the stored tree under the current leaf score and beta; its
-    correction term is zero at the acting parameters (docs/algorithm.md)."""
+    correction term is zero at the acting parameters (docs/algorithm.md). With ``estimator: exact``
+    the log-probability is the record's (the candidates, the proposal's actions inside the tree where
+    ``store_inner``, and the choice); with ``update_leaf: acting`` the update's logits use the leaf
+    scores stored at acting time (``record["leaf_score"]``)."""
 
     modes = MODES
     train_eval_modes = ("mean", "sample", "proposal")

@@ -91,7 +91,8 @@ def choose(l: jax.Array, candidates: jax.Array, key: jax.Array, mode: str) -> tu
 # Each maps (logits l (..., K) under the current leaf score and beta, the proposal's current and
 # acting-time log-densities of the candidates (..., K), the chosen index k*) to
 # (log-probability parts (..., P), logits of the candidate distribution whose entropy is reported).
-# PPO clips each part's ratio on its own (`stmax_mjx.ppo.loss`); at the acting parameters
+# PPO clips each part's ratio on its own, or their product as one (``ppo.ratio_clip``,
+# `stmax_mjx.ppo.loss`); at the acting parameters
 # (current = acting densities) the parts are the acting-time log-probabilities.
 
 
