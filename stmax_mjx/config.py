@@ -154,8 +154,10 @@ class TreeConfig:
     """Actions below the root: samples of the proposal, parent action + Gaussian noise, or uniform."""
     estimator: Literal[tuple(ESTIMATORS)] = "snis"
     """Log-probability PPO ratios: ``snis`` (softmax of the logits corrected by the proposal's
-    density ratio; consistent as K grows) or ``exact`` (the K candidates and the choice as one
-    action: unbiased at every K; its candidate and choice ratios are clipped apart)."""
+    density ratio; consistent as K grows) or ``exact`` (the K candidates, the proposal's actions
+    inside the tree and the choice as one action: unbiased at every K and depth, at the cost of
+    storing the inner actions and their observations; refused with pruning and a learned or
+    value_pg leaf; its candidate and choice ratios are clipped as ppo.ratio_clip says)."""
     leaf: Literal[LEAVES] = "value"
     """Leaf score W: its own learned head, the critic (no policy gradient), or the critic with it."""
     update_leaf: Literal["current", "acting"] = "current"
