@@ -1,13 +1,17 @@
-"""Training across processes (`stmax_mjx.distributed`): the faults that need no training.
+"""Training across processes (`stmax_mjx.distributed`), as child processes on localhost (2
+processes, CPU, gloo collectives, a free port, a timeout each).
 
-Each case starts `stmax train` as child processes on localhost (2 processes, CPU, gloo collectives)
-with a free port and a timeout, and checks that every process ends with one clear error line and
-writes nothing. (Training 2 processes x 2 simulated devices against 1 process x 4 devices is
-`tests/distributed_runs.py`; see docs/distributed.md for its status.)
+* Faults that need no training: every process ends with one clear error line and writes nothing.
+* Training (`tests/distributed_runs.py`, the tiny config of tests/multidevice_runs.py): 2 processes
+  x 2 simulated devices train what 1 process x 4 devices trains (every record and the final
+  checkpoint to float tolerance, as tests/test_sharding.py compares), and a run resumes across
+  process counts (2 -> 1 and 1 -> 2). The children share this session's persistent compilation
+  cache (tests/conftest.py): warm, the three phases take about 5 minutes on 2 busy cores.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import pathlib
 import socket
@@ -16,8 +20,11 @@ import sys
 import time
 
 import jax
+import pytest
 
+from stmax_mjx import train
 from tests.multidevice_runs import DEPTH0
+from tests.test_sharding import assert_same_training
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -75,3 +82,62 @@ def test_mismatched_configs(tmp_path):
         assert len(errors) == 1, err[-2000:]
         assert "the config of process 1 differs from process 0's" in errors[0], errors
     assert not (tmp_path / "run").exists()
+
+
+def _run_children(argvs, timeout_s):
+    """Start ``python -m tests.distributed_runs ARGV`` for every ARGV at once; wait for each (a
+    timeout each); on any failure kill the others and fail with their stderr."""
+    procs = [subprocess.Popen([sys.executable, "-m", "tests.distributed_runs", *argv], cwd=ROOT,
+                              env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for argv in argvs]
+    errs = []
+    try:
+        for p in procs:
+            try:
+                _, err = p.communicate(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                _, err = p.communicate()
+                err += f"\n(timed out after {timeout_s} s)"
+            errs.append(err)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    for argv, p, err in zip(argvs, procs, errs, strict=True):
+        assert p.returncode == 0, f"{' '.join(argv)}: exit code {p.returncode}\n{err[-4000:]}"
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """1 process x 4 devices (``ref``, ``c`` for 2 iterations), then 2 processes x 2 devices
+    (``a``, ``b`` for 2 iterations, ``c`` resumed: 1 process -> 2), then ``b`` resumed in 1
+    process (2 -> 1): tests/distributed_runs.py."""
+    out = tmp_path_factory.mktemp("distributed")
+    _run_children([["ref", str(out)]], timeout_s=900)
+    port = str(_free_port())
+    _run_children([["mp", str(out), port, "0"], ["mp", str(out), port, "1"]], timeout_s=900)
+    _run_children([["resume", str(out), "b"]], timeout_s=600)
+    return out
+
+
+def test_two_processes_train_as_one(runs):
+    """2 processes x 2 devices (the envs split over 4 devices of 2 processes, evaluated on them)
+    train what 1 process x 4 devices trains: every record and the final checkpoint; process 1
+    writes nothing and returns process 0's summary."""
+    s0, s1 = (json.loads((runs / f"mp-{p}.json").read_text())["a"] for p in (0, 1))
+    assert s0["complete"] and (s0["processes"], s0["devices"], s0["sharded_axis"]) == (2, 4, "envs")
+    assert s1["processes"] == 2 and s1["iterations"] == s0["iterations"]
+    assert not (runs / "p1-never").exists()
+    assert_same_training(runs / "ref", runs / "a")
+
+
+@pytest.mark.parametrize("name", ["b", "c"])
+def test_resume_across_process_counts(runs, name):
+    """2 iterations in 2 processes resumed in 1 (``b``), and in 1 resumed in 2 (``c``): the
+    uninterrupted run of 1 process x 4 devices."""
+    assert [r["iteration"] for r in train.read_metrics(runs / name) if r["kind"] == "train"] == [1, 2, 3, 4]
+    s = json.loads((runs / ("resume-0.json" if name == "b" else "mp-0.json")).read_text())[name]
+    assert s["complete"] and s["processes"] == (1 if name == "b" else 2)
+    assert_same_training(runs / "ref", runs / name)
