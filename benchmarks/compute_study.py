@@ -153,7 +153,8 @@ def improvement(x: np.ndarray, y: np.ndarray, reps: int) -> tuple[float, float, 
 
     point, ci = rly.get_interval_estimates({"x,y": (x[:, None], y[:, None])},
                                            metrics.probability_of_improvement, reps=reps)
-    return float(point["x,y"]), float(ci["x,y"][0]), float(ci["x,y"][1])
+    lo, hi = np.ravel(ci["x,y"])
+    return float(point["x,y"]), float(lo), float(hi)
 
 
 def report(out: pathlib.Path, episodes: int, reps: int) -> dict[str, Any]:

@@ -1,0 +1,85 @@
+"""The studies' statistics: `benchmarks/lookahead.py`'s IQM and `benchmarks/compute_study.py`'s
+comparison at equal env steps and equal task steps, on synthetic run directories (no training)."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+from scipy import stats
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+
+import compute_study  # noqa: E402
+import lookahead  # noqa: E402
+
+from stmax_mjx import config, runs  # noqa: E402
+
+
+@pytest.mark.parametrize("n", [4, 8, 16, 40])
+def test_iqm_is_the_25_percent_trimmed_mean(n):
+    x = np.random.default_rng(n).normal(size=n) ** 3
+    np.testing.assert_allclose(lookahead.iqm(x), stats.trim_mean(x, 0.25), rtol=1e-12)
+
+
+def _fake_arm(out: pathlib.Path, task: str, arm: str, finals: np.ndarray, evals: int = 4):
+    """A run directory of ``arm`` whose deterministic evaluations rise linearly to ``finals``."""
+    cfg = compute_study.arm_config(task, arm, len(finals), "cpu", [])
+    d = compute_study.run_dir(out, task, arm)
+    d.mkdir(parents=True)
+    (d / "config.yaml").write_text(config.dump(cfg))
+    per_env = runs.task_steps_per_env_step(cfg)
+    total = cfg.num_iterations * cfg.batch_size
+    rows = []
+    for i in range(1, evals + 1):
+        env = total * i // evals
+        rows.append({"kind": "eval", "mode": "mean", "iteration": i, "env_steps": env,
+                     "task_steps": env * per_env, "time": float(i),
+                     "per_seed_mean": (finals * i / evals).tolist()})
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_compute_study_compares_at_equal_env_and_task_steps(tmp_path):
+    """tree-m far above PPO at equal env steps (separated, P(improvement) 1) but equal to ppo-wide at
+    its own task steps (not separated); tree-m1 is compared with ppo-wide at tree-m1's task steps,
+    an earlier evaluation of ppo-wide."""
+    task, seeds = "cartpole-swingup", 10
+    rng = np.random.default_rng(0)
+    noise = rng.normal(0, 5, seeds)
+    _fake_arm(tmp_path, task, "ppo", 100 + noise)
+    _fake_arm(tmp_path, task, "ppo-wide", 400 + noise[::-1])
+    _fake_arm(tmp_path, task, "tree-m", 400 + noise)
+    _fake_arm(tmp_path, task, "tree-m1", 300 + noise)
+    doc = compute_study.report(tmp_path, episodes=1, reps=500)
+    rows = {r["arm"]: r for r in doc["tasks"][task]}
+    assert set(rows) == {"ppo", "ppo-wide", "tree-m", "tree-m1"}  # no ppo+tree without a summary
+    tree = rows["tree-m"]
+    assert tree["vs_ppo_env"]["separated"] and tree["vs_ppo_env"]["p_improvement"][0] == 1.0
+    assert not tree["vs_ppo_task"]["separated"]
+    np.testing.assert_allclose(tree["vs_ppo_task"]["ppo_iqm"][0], stats.trim_mean(400 + noise, 0.25))
+    # tree-m1 spends a quarter of tree-m's task steps (m = 4): ppo-wide's first evaluation of four
+    m1 = rows["tree-m1"]
+    wide_first = (400 + noise[::-1]) / 4
+    np.testing.assert_allclose(m1["vs_ppo_task"]["ppo_iqm"][0], stats.trim_mean(wide_first, 0.25))
+    assert m1["vs_ppo_task"]["p_improvement"][0] == 1.0
+    text = compute_study.format_report(doc)
+    assert "not separated" in text and "| tree-m | 10 |" in text
+    assert "vs_ppo_env" not in rows["ppo"]
+
+
+def test_compute_study_arms_cost_what_the_table_says():
+    """ppo-wide has S times ppo's envs and env steps, S = tree-m's task steps per env step; the tree
+    arms train ppo's env steps."""
+    task = "cheetah-run"
+    ppo, wide, tree = (compute_study.arm_config(task, a, 10, "cpu", [])
+                       for a in ("ppo", "ppo-wide", "tree-m"))
+    s = runs.task_steps_per_env_step(tree)
+    a = compute_study.ARMS[task]
+    assert s == a["branching"][0] * a["edge_steps"]
+    assert wide.env.num_envs == s * ppo.env.num_envs
+    assert wide.train.total_env_steps == s * ppo.train.total_env_steps
+    assert tree.train.total_env_steps == ppo.train.total_env_steps == a["budget"]
+    assert tree.tree.edge_steps == a["edge_steps"] and runs.task_steps_per_env_step(ppo) == 1
