@@ -168,7 +168,8 @@ def report(out: pathlib.Path, episodes: int, reps: int) -> dict[str, Any]:
             d = run_dir(out, task, arm)
             if arm == "ppo+tree":
                 s = tree_at_eval_scores(out, task, episodes)
-                env_steps = ARMS[task]["budget"]
+                c = learning.curve(ppo_dir) if ppo_dir.is_dir() else {"env_steps": []}
+                env_steps = c["env_steps"][-1] if c["env_steps"] else None
                 task_steps = env_steps  # training's; planning costs at evaluation only
             else:
                 if not (d / "config.yaml").is_file():
