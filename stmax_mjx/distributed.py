@@ -21,21 +21,28 @@ Faults end every process with one line:
   before JAX's own connection deadline (set later) aborts the process with a stack trace;
 * processes whose code, JAX version or resolved config differ (`check_same`, right after
   initialize, before anything is written or compiled): every process raises `DistributedError`;
-* a process that dies mid-run: JAX's coordination service stops hearing its heartbeats and, after
-  ``timeout`` seconds, ends every other process with its own fatal line (``Terminating process
-  because the JAX distributed service detected fatal errors ... stopped sending heartbeats``).
-  Checkpoints are written atomically (`stmax_mjx.checkpoint.save`): none is ever half-written.
+* a process that dies (or hangs) mid-run: each process runs a watchdog (`_Watchdog`, two daemon
+  threads started by `initialize`) that heartbeats every few seconds through JAX's coordination
+  key-value store and watches the others' beats; when a process has not beaten for ``timeout``
+  seconds (or, seen from processes other than 0, the store itself stopped answering: process 0
+  serves it), every other process prints one line (`stopped_line`) and exits with code 2, before
+  JAX's own heartbeat deadline (set 60 s later) aborts it with a stack trace. The line names the
+  newest checkpoint (`note_checkpoint`). Checkpoints are written atomically
+  (`stmax_mjx.checkpoint.save`): a process ended mid-save leaves only a temporary file that
+  `stmax_mjx.checkpoint.list_checkpoints` ignores, never a half-written checkpoint.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import pathlib
 import sys
 import threading
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -44,6 +51,9 @@ from stmax_mjx.config import ConfigError
 
 DEFAULT_TIMEOUT = 120  # seconds: joining, heartbeats, shutdown
 JOIN_EXIT_CODE = 2
+EXIT_CODE = 2  # every fault of a multi-process run
+JAX_GRACE = 60  # seconds JAX's own deadlines (join, heartbeat, shutdown) come after ours
+_KV = "stmax_mjx/"  # our keys in JAX's coordination key-value store
 
 
 class DistributedError(ConfigError):
@@ -113,17 +123,193 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
         kwargs: dict[str, Any] = {} if auto else {
             "coordinator_address": coordinator, "num_processes": num_processes,
             "process_id": process_id}
-        # JAX's own deadline later than the watchdog's: its expiry aborts with a stack trace
-        jax.distributed.initialize(**kwargs, initialization_timeout=int(timeout) + 60,
-                                   heartbeat_timeout_seconds=max(int(timeout), 1),
-                                   shutdown_timeout_seconds=max(int(timeout), 1))
+        # JAX's own deadlines later than our watchdogs': their expiry aborts with a stack trace
+        late = int(timeout) + 1 + JAX_GRACE
+        jax.distributed.initialize(**kwargs, initialization_timeout=late,
+                                   heartbeat_timeout_seconds=late, shutdown_timeout_seconds=late)
     except (ValueError, TypeError, RuntimeError) as e:  # e.g. auto-detection found no cluster
         raise DistributedError(f"jax.distributed.initialize {who}: {e}") from None
     finally:
         watchdog.cancel()
+    if jax.process_count() > 1:
+        _start_watchdog(timeout)
     # Uncommitted arrays (MJX's model data, `jnp.asarray`) go to this process's first device, not
     # to the first device of the run (process 0's, which this process cannot address).
     jax.config.update("jax_default_device", jax.local_devices()[0])
+
+
+def watch_interval(timeout: float) -> float:
+    """Seconds between heartbeats (and checks) of the watchdog of a run of ``timeout``: a few."""
+    return min(5.0, max(0.5, timeout / 5))
+
+
+def stopped_line(stopped: list[int], index: int, count: int, timeout: float,
+                 run: tuple[str, int | None] | None) -> str:
+    """The one line of a process (``index`` of ``count``) that ends because processes ``stopped``
+    have not beaten for ``timeout`` seconds; ``run``: the run directory and its newest checkpoint's
+    iteration (None: none yet), where known."""
+    who = (f"process {stopped[0]}" if len(stopped) == 1 else
+           f"processes {', '.join(map(str, stopped))}")
+    if 0 in stopped and index != 0:
+        who += " (the coordinator)"
+    line = (f"stmax train: error: {who} of {count} stopped answering (no heartbeat for "
+            f"{timeout:g} s); ending this process ({index} of {count})")
+    if run is not None:
+        directory, it = run
+        line += (f"; the newest checkpoint in {directory} is iteration {it} (continue with stmax "
+                 f"train --resume {directory})" if it is not None else
+                 f"; {directory} has no checkpoint yet")
+    return line
+
+
+class _Watchdog:
+    """Heartbeats of this process through JAX's coordination key-value store, and the watch over
+    the others' (two daemon threads, so that neither a blocked store call nor a main thread blocked
+    in a collective, which releases the GIL, keeps the watch from ending the process).
+
+    ``_beat`` writes ``stmax_mjx/beat/<index>`` (a counter) every ``interval`` seconds and reads
+    every key under ``stmax_mjx/``; ``_watch`` ends the process (`stopped_line`, exit code 2) when
+    a peer's counter has not changed for ``timeout`` seconds by this process's clock (no clocks are
+    compared across hosts), or when the store has not answered for as long (process 0, which
+    serves it, is gone). A process that announced it is exiting (``stmax_mjx/done/<index>``, from
+    `atexit`) is no longer watched, and one that is exiting itself ignores a store that stopped."""
+
+    def __init__(self, client: Any, index: int, count: int, timeout: float):
+        self.client, self.index, self.count, self.timeout = client, index, count, timeout
+        self.interval = watch_interval(timeout)
+        now = time.monotonic()
+        self.last: dict[int, tuple[str | None, float]] = {
+            p: (None, now) for p in range(count) if p != index}
+        self.answered = now  # the store's last answer
+        self.done: set[int] = set()
+        self.exiting = False
+        self.run: tuple[str, int | None] | None = None
+        self.lock = threading.Lock()
+
+    def start(self) -> None:
+        for fn in (self._beat, self._watch):
+            threading.Thread(target=fn, name=f"stmax-watchdog{fn.__name__}", daemon=True).start()
+
+    def _beat(self) -> None:
+        n = 0
+        while True:
+            n += 1
+            try:
+                self.client.key_value_set(f"{_KV}beat/{self.index}", str(n), allow_overwrite=True)
+                got = dict(self.client.key_value_dir_get(_KV))
+            except Exception:  # the store is unreachable: `_watch` counts the silence
+                time.sleep(self.interval)
+                continue
+            now = time.monotonic()
+            with self.lock:
+                self.answered = now
+                for key, value in got.items():
+                    kind, _, p = key.removeprefix("/").removeprefix(_KV).partition("/")
+                    if kind == "beat" and p.isdigit() and int(p) in self.last:
+                        if self.last[int(p)][0] != value:
+                            self.last[int(p)] = (value, now)
+                    elif kind == "done" and p.isdigit():
+                        self.done.add(int(p))
+                    elif kind == "checkpoint" and self.index != 0:
+                        directory, it = json.loads(value)
+                        self.run = (directory, it)
+            time.sleep(self.interval)
+
+    def _watch(self) -> None:
+        while True:
+            time.sleep(self.interval)
+            now = time.monotonic()
+            with self.lock:
+                stopped = sorted(p for p, (_, t) in self.last.items()
+                                 if now - t > self.timeout and p not in self.done)
+                if (self.index != 0 and now - self.answered > self.timeout and 0 not in self.done
+                        and not self.exiting):
+                    stopped = sorted({0, *stopped})
+                run = self.run
+            if stopped:
+                self.end(stopped_line(stopped, self.index, self.count, self.timeout, run))
+
+    def end(self, line: str) -> None:
+        with contextlib.suppress(Exception):
+            sys.stdout.flush()
+        print(line, file=sys.stderr, flush=True)
+        os._exit(EXIT_CODE)
+
+    def hold(self) -> None:
+        """Called where the main thread fails with an error that a peer's death can cause (a
+        collective whose connection was reset): wait for the verdict. Returns (the error is then
+        raised) once every watched peer has beaten twice since (alive: a dead one beats at most
+        once more, written before it died), or after ``timeout`` and two intervals; `_watch` ends
+        the process first where a peer stopped."""
+        def beats() -> dict[int, int]:
+            with self.lock:
+                return {p: int(v or 0) for p, (v, _) in self.last.items() if p not in self.done}
+
+        before = beats()
+        deadline = time.monotonic() + self.timeout + 2 * self.interval
+        while time.monotonic() < deadline:
+            time.sleep(self.interval / 2)
+            now = beats()
+            if all(now.get(p, 0) >= n + 2 for p, n in before.items() if p in now):
+                return
+
+    def note_checkpoint(self, directory: str, iteration: int | None) -> None:
+        if self.index == 0:  # the others learn process 0's (`_beat`)
+            with self.lock:
+                self.run = (directory, iteration)
+            with contextlib.suppress(Exception):
+                self.client.key_value_set(f"{_KV}checkpoint", json.dumps([directory, iteration]),
+                                          allow_overwrite=True)
+
+    def exit(self) -> None:
+        """At interpreter exit: tell the others, keep beating and watching them while JAX shuts
+        down (its barrier waits for every process), but no longer count a silent store (process 0
+        may have left first)."""
+        with self.lock:
+            self.exiting = True
+        with contextlib.suppress(Exception):
+            self.client.key_value_set(f"{_KV}done/{self.index}", "1", allow_overwrite=True)
+
+
+_watchdog: _Watchdog | None = None
+
+
+def _start_watchdog(timeout: float) -> None:
+    import atexit
+
+    import jax
+    from jax._src import distributed as jax_distributed
+
+    global _watchdog
+    _watchdog = _Watchdog(jax_distributed.global_state.client, jax.process_index(),
+                          jax.process_count(), timeout)
+    _watchdog.start()
+    atexit.register(_watchdog.exit)
+
+
+@contextlib.contextmanager
+def peers_checked() -> Iterator[None]:
+    """Around the work of a multi-process run (`stmax_mjx.train.train`): an error other than ours
+    (`ConfigError`, `RunError`, `CheckpointError`), e.g. gloo's ``Connection reset by peer`` from a
+    collective whose peer died, waits for the watchdog's verdict (`_Watchdog.hold`): where a
+    process stopped, this one ends with the watchdog's line instead of a traceback; else the error
+    is raised (after every peer beat twice: a few seconds). Nothing in one process."""
+    try:
+        yield
+    except Exception as e:
+        from stmax_mjx.checkpoint import CheckpointError
+        from stmax_mjx.runs import RunError
+
+        if _watchdog is not None and not isinstance(e, ConfigError | RunError | CheckpointError):
+            _watchdog.hold()
+        raise
+
+
+def note_checkpoint(directory: pathlib.Path | str, iteration: int | None) -> None:
+    """The run directory and its newest checkpoint's iteration (None: none yet), for the line of a
+    process that ends because another stopped (process 0's is sent to every process)."""
+    if _watchdog is not None:
+        _watchdog.note_checkpoint(str(directory), iteration)
 
 
 def _code_digest() -> str:

@@ -294,8 +294,17 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
 
     In a multi-process run (`stmax_mjx.distributed.initialize` first) every process calls it with
     the same arguments; only process 0 reads or writes ``out`` (the others may pass any path), and
-    every process returns the summary.
+    every process returns the summary. An error that a process's death can cause (a collective's
+    connection reset) waits for the watchdog's verdict (`distributed.peers_checked`).
     """
+    with distributed.peers_checked():
+        return _train(cfg, out, force=force, progress=progress, resume=resume,
+                      stop_after=stop_after, devices=devices, hooks=hooks)
+
+
+def _train(cfg: config.Config, out: pathlib.Path | str, *, force: bool, progress: bool,
+           resume: bool, stop_after: int | None, devices: int | None,
+           hooks: Sequence[Hook]) -> dict[str, Any]:
     out = pathlib.Path(out)
     processes, main = jax.process_count(), distributed.is_main()
     if resume:
@@ -317,6 +326,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
             (out / "config.yaml").write_text(config.dump(cfg))
 
         distributed.from_main(prepare)
+        distributed.note_checkpoint(out, None)  # for the line of a process ended by another's death
     trainer = Trainer.for_config(cfg)
     compiling = trainer.compile_in_background(evaluate=bool(cfg.eval.every))  # every=0: no evaluation
     log = MetricsLog(out) if main else _NoLog()
@@ -337,6 +347,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
             ts = distributed.broadcast(ts, trainer.template())
         ts = trainer.place(ts)
         start = int(ck_meta["iteration"])
+        distributed.note_checkpoint(out, start)
         if main:
             print(f"resuming from iteration {start} ({start * cfg.batch_size} env steps per seed, "
                   f"{got['name']})", file=sys.stderr)
@@ -437,6 +448,7 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
                 checkpoint.save(ckpt_dir, it, whole, {**meta, "env_steps": env_steps,
                                                       "time": prior_time + time.perf_counter() - t0},
                                 keep=cfg.train.keep_checkpoints)
+                distributed.note_checkpoint(out, it)
         elif do_ckpt:
             checkpoint.save(ckpt_dir, it, ts, {**meta, "env_steps": env_steps,
                                                "time": prior_time + time.perf_counter() - t0},

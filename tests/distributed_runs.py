@@ -4,6 +4,7 @@ process: the device count and `jax.distributed` must be set before JAX creates i
     python -m tests.distributed_runs ref OUT_DIR             # 1 process, 4 simulated CPU devices
     python -m tests.distributed_runs mp OUT_DIR PORT PID     # process PID of 2, 2 devices each
     python -m tests.distributed_runs resume OUT_DIR NAME     # 1 process, 4 devices: resume NAME
+    python -m tests.distributed_runs cli ARGS...             # `stmax ARGS...`, 2 devices
 
 Runs (cartpole-balance, tests/multidevice_runs.py's tiny config, 2 seeds x 8 envs on 4 devices:
 the envs split; 4 iterations, checkpoints every 2):
@@ -11,6 +12,10 @@ the envs split; 4 iterations, checkpoints every 2):
 * ``ref``: ``ref`` (evaluated every 2 iterations) and ``c`` (not evaluated, 2 iterations);
 * ``mp``: ``a`` as ``ref``; ``b`` as ``c``; then ``c`` resumed to the end (1 process -> 2);
 * ``resume``: ``b`` resumed to the end (2 processes -> 1).
+
+``cli`` runs the command line (`stmax_mjx.cli.main`); with ``STMAX_TEST_DIE_AFTER_GATHER=1`` in its
+environment the process ends itself (``os._exit(9)``, no cleanup) right after its first gather of
+the state for a checkpoint (`distributed.gather`): a process that dies mid-run (tests only).
 
 Process 1 is given the run directories under ``OUT_DIR/p1-never/`` (it must write nothing: the test
 checks that folder never exists). Each process writes ``OUT_DIR/<mode>-<pid>.json``: the summaries.
@@ -32,7 +37,8 @@ SHORT = [*NO_EVAL, "train.devices=4"]
 
 def main(argv: list[str]) -> None:
     mode, out = argv[0], pathlib.Path(argv[1])
-    flags = _FLAGS4 if mode != "mp" else _FLAGS4.replace("device_count=4", "device_count=2")
+    flags = _FLAGS4 if mode not in ("mp", "cli") else _FLAGS4.replace("device_count=4",
+                                                                       "device_count=2")
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()
     import jax
 
@@ -44,6 +50,21 @@ def main(argv: list[str]) -> None:
     from stmax_mjx import config, distributed, runtime
 
     runtime.setup()
+    if mode == "cli":
+        if os.environ.get("STMAX_TEST_DIE_AFTER_GATHER") == "1":
+            gather = distributed.gather
+
+            def gather_then_die(tree):
+                whole = gather(tree)
+                print("distributed_runs: this process dies now (os._exit(9))", file=sys.stderr,
+                      flush=True)
+                os._exit(9)
+                return whole
+
+            distributed.gather = gather_then_die
+        from stmax_mjx import cli
+
+        sys.exit(cli.main(argv[1:]))
     pid = 0
     if mode == "mp":
         port, pid = argv[2], int(argv[3])

@@ -20,6 +20,7 @@ import sys
 import time
 
 import jax
+import numpy as np
 import pytest
 
 from stmax_mjx import train
@@ -82,6 +83,71 @@ def test_mismatched_configs(tmp_path):
         assert len(errors) == 1, err[-2000:]
         assert "the config of process 1 differs from process 0's" in errors[0], errors
     assert not (tmp_path / "run").exists()
+
+
+def test_process_dies_mid_run(tmp_path):
+    """Process 1 of 2 ends itself (``os._exit(9)``) right after the gather of its first checkpoint
+    (iteration 1, tests/distributed_runs.py): process 0, whose next collective fails ("connection
+    reset by peer"), ends within --distributed-timeout (10 s) + a margin of its death with exit code
+    2 and one last line naming process 1 and the newest checkpoint (no traceback, nothing of JAX's
+    after it); every checkpoint listed in the run directory loads."""
+    from stmax_mjx import checkpoint, distributed
+
+    port, run, timeout_s = _free_port(), tmp_path / "run", 10
+    argv = ["train", "cartpole-balance", "--out", str(run), "--preset", "none", "--no-progress",
+            "--coordinator", f"localhost:{port}", "--num-processes", "2", "--distributed-timeout",
+            str(timeout_s), "--set", *DEPTH0, "eval.every=0", "train.checkpoint_every=1",
+            "train.devices=4"]
+    procs = [subprocess.Popen([sys.executable, "-m", "tests.distributed_runs", "cli", *argv,
+                               "--process-id", str(pid)], cwd=ROOT,
+                              env={**_env(), "STMAX_TEST_DIE_AFTER_GATHER": str(pid)},
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for pid in (0, 1)]
+    try:
+        _, err1 = procs[1].communicate(timeout=900)
+        died = time.perf_counter()
+        _, err0 = procs[0].communicate(timeout=timeout_s + 60)
+        ended = time.perf_counter()
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    assert procs[1].returncode == 9, err1[-3000:]
+    assert procs[0].returncode == distributed.EXIT_CODE, err0[-3000:]
+    assert ended - died < timeout_s + 30, (ended - died, err0[-3000:])
+    lines = [line for line in err0.splitlines() if line.strip()]
+    print(f"process 0 ended {ended - died:.1f} s after process 1 died; its last lines:",
+          *lines[-3:], sep="\n")
+    want = distributed.stopped_line([1], 0, 2, timeout_s, (str(run), 1))
+    assert lines[-1] == want, err0[-3000:]
+    assert "Traceback" not in err0 and "Terminating process" not in err0, err0[-3000:]
+    found = checkpoint.list_checkpoints(run / "checkpoints")
+    assert [int(p.name[5:13]) for p in found] == [1], found
+    for path in found:
+        checkpoint.read_meta(path)  # every listed checkpoint reads whole
+
+
+def test_killed_mid_save(tmp_path):
+    """A process ended (``os._exit``) in the middle of `checkpoint.save` (after writing, before the
+    rename) leaves only its temporary file: the listing shows the earlier checkpoint alone, which
+    loads."""
+    from stmax_mjx import checkpoint
+
+    code = ("import os, sys, numpy as np\n"
+            "from stmax_mjx import checkpoint\n"
+            "d = sys.argv[1]\n"
+            "checkpoint.save(d, 1, {'w': np.arange(3.0)}, {'task': 't'})\n"
+            "os.fsync = lambda fd: os._exit(9)\n"
+            "checkpoint.save(d, 2, {'w': np.arange(1e6)}, {'task': 't'})\n")
+    p = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=ROOT, env=_env(),
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 9, p.stderr[-2000:]
+    assert any(f.name.startswith(".ckpt_00000002.msgpack.tmp-") for f in tmp_path.iterdir())
+    found = checkpoint.list_checkpoints(tmp_path)
+    assert [f.name for f in found] == ["ckpt_00000001.msgpack"]
+    state, meta = checkpoint.load(found[0], {"w": np.zeros(3)}, expect={"task": "t"})
+    assert meta["iteration"] == 1 and np.array_equal(np.asarray(state["w"]), np.arange(3.0))
 
 
 def _run_children(argvs, timeout_s):
