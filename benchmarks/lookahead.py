@@ -75,11 +75,14 @@ def grid(name: str) -> list[Shape]:
     base = dict(branching=(32,), edge_steps=4, beta=1.0)
     if name == "small":
         return [Shape(), Shape((4,), 2, 1.0, "base")]
+    # cheapest first (a stopped sweep keeps the most rows): the betas share the base's compile
     rows = [Shape(), Shape(**base, factor="base")]
-    rows += [Shape((k,), 4, 1.0, "width") for k in (8, 128)]
-    rows += [Shape((32,), m, 1.0, "edge_steps") for m in (1, 2, 8, 16)]
-    rows += [Shape(b, 4, 1.0, "depth") for b in ((32, 4), (32, 4, 2))]
     rows += [Shape((32,), 4, b, "beta") for b in (0.01, 0.1, 10.0, 100.0)]
+    rows += [Shape((32,), m, 1.0, "edge_steps") for m in (1, 2)]
+    rows += [Shape((8,), 4, 1.0, "width")]
+    rows += [Shape((32,), 8, 1.0, "edge_steps"), Shape((128,), 4, 1.0, "width")]
+    rows += [Shape((32, 4), 4, 1.0, "depth"), Shape((32,), 16, 1.0, "edge_steps")]
+    rows += [Shape((32, 4, 2), 4, 1.0, "depth")]
     return rows
 
 

@@ -569,6 +569,23 @@ def scaling_cpu(results: pathlib.Path) -> str:
          "env steps/s", "efficiency", "iteration (s)", "compile (s)"], rows))
 
 
+def lookahead(results: pathlib.Path) -> str:
+    """`benchmarks/lookahead.py`: a tree at evaluation on trained runs, one row per (run, shape),
+    files in their ``order``; each file's manifest entry names how its run was trained (``note``)."""
+    srcs, rows = Sources(), []
+    for e in some(results, "lookahead"):
+        src, data = speed_run(results, e.rel)
+        if e.get("note"):
+            src.note = f"{src.note} {e['note']}".strip()
+        ref = srcs.ref(src)
+        rows += [[ref, r["task"], r["factor"], r["shape"], str(r["task_steps_per_decision"]),
+                  f"{r['lookahead_s']:.2f}", f"{r['return_mean']:.1f} ± {r['return_std']:.1f}",
+                  f"{r['return_iqm']:.1f}"] for r in data]
+    return block_text(srcs, markdown_table(
+        ["cmd", "task", "factor", "tree at evaluation (K, edge steps m, beta)", "task steps / decision",
+         "look-ahead (s)", "return (mean ± std over episodes)", "IQM"], rows))
+
+
 def learning_gpu_depth0(results: pathlib.Path) -> str:
     """Depth 0 on the GPU: a runs table of every run, in ``order``, and the evaluations side by side
     of the runs with a ``column`` (its title)."""
@@ -831,6 +848,7 @@ BLOCKS: dict[str, Callable[[pathlib.Path], str]] = {
     "train-speed-gpu": train_speed_gpu,
     "train-speed-cpu": train_speed_cpu,
     "scaling-cpu": scaling_cpu,
+    "lookahead": lookahead,
     "learning-gpu-depth0": learning_gpu_depth0,
     "learning-gpu-depth": learning_gpu_depth,
     "learning-cpu-depth": learning_cpu_depth,
