@@ -21,15 +21,21 @@ Faults end every process with one line:
   before JAX's own connection deadline (set later) aborts the process with a stack trace;
 * processes whose code, JAX version or resolved config differ (`check_same`, right after
   initialize, before anything is written or compiled): every process raises `DistributedError`;
-* a process that dies (or hangs) mid-run: each process runs a watchdog (`_Watchdog`, two daemon
+* a process that dies (or freezes whole) mid-run: each process runs a watchdog (`_Watchdog`, two daemon
   threads started by `initialize`) that heartbeats every few seconds through JAX's coordination
   key-value store and watches the others' beats; when a process has not beaten for ``timeout``
   seconds (or, seen from processes other than 0, the store itself stopped answering: process 0
   serves it), every other process prints one line (`stopped_line`) and exits with code 2, before
   JAX's own heartbeat deadline (set 60 s later) aborts it with a stack trace. The line names the
-  newest checkpoint (`note_checkpoint`). Checkpoints are written atomically
-  (`stmax_mjx.checkpoint.save`): a process ended mid-save leaves only a temporary file that
-  `stmax_mjx.checkpoint.list_checkpoints` ignores, never a half-written checkpoint.
+  newest checkpoint (`note_checkpoint`). A collective that fails because its peer died (gloo's
+  ``Connection reset by peer``) waits for the watchdog's verdict (`peers_checked`). Not handled:
+  where process 0 itself dies, JAX's client in every other process sees its coordination service
+  gone at once and aborts (``Terminating process because the JAX distributed service detected
+  fatal errors``, exit code 134): this JAX version lets Python replace that abort only through the
+  client's ``missed_heartbeat_callback``, which jax.distributed.initialize does not expose and
+  which fails to convert its status (``std::bad_cast``) when given directly. Checkpoints are
+  written atomically (`stmax_mjx.checkpoint.save`): a process ended mid-save leaves only a
+  temporary file that `stmax_mjx.checkpoint.list_checkpoints` ignores, never a half-written one.
 """
 
 from __future__ import annotations
