@@ -264,7 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "srun, Open MPI, Kubernetes; JAX's cluster detection)")
     g.add_argument("--distributed-timeout", type=float, default=120, metavar="S",
                    help="seconds to wait for every process to join (then exit 2) and after which a "
-                        "process that stopped sending heartbeats ends the others (default 120)")
+                        "process that stopped sending heartbeats ends the others (one line each, "
+                        "exit 2; default 120)")
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("eval", help="evaluate a trained policy: returns of full episodes")

@@ -2,6 +2,9 @@
 processes, CPU, gloo collectives, a free port, a timeout each).
 
 * Faults that need no training: every process ends with one clear error line and writes nothing.
+* A process that dies mid-run (tests/distributed_runs.py ``cli``): the other ends within the
+  timeout with one line naming it and the newest checkpoint; every listed checkpoint reads. A
+  process killed mid-save leaves no checkpoint half-written.
 * Training (`tests/distributed_runs.py`, the tiny config of tests/multidevice_runs.py): 2 processes
   x 2 simulated devices train what 1 process x 4 devices trains (every record and the final
   checkpoint to float tolerance, as tests/test_sharding.py compares), and a run resumes across
