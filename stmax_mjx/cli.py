@@ -99,6 +99,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     policy = evaluate.load_policy(args.run_dir, args.checkpoint, args.seed_index,
                                   tree_free=args.policy == "proposal", tree=args.set,
                                   warn=_warn)
+    # every check that can refuse before the compile line
+    evaluate.check_eval_memory(policy, args.episodes if args.backend == "mjx" else 1)
     with _compiling("the evaluation rollout"):
         result = evaluate.evaluate(policy, args.episodes, args.mode, args.seed, args.backend)
     print(json.dumps(result, indent=2) if args.json else evaluate.format_result(result))
@@ -128,11 +130,18 @@ def _cmd_record(args: argparse.Namespace) -> int:
     policy = evaluate.load_policy(args.run_dir, args.checkpoint, args.seed_index,
                                   tree_free=args.policy == "proposal", tree=args.set,
                                   warn=_warn)
-    with _compiling("the evaluation rollout"):
-        summary = record.record(policy, args.out, episodes=args.episodes, mode=args.mode,
-                                camera=args.camera, width=args.width, height=args.height,
-                                fps=args.fps, max_steps=args.max_steps, seed=args.seed,
-                                force=args.force, progress=not args.no_progress)
+    t0 = time.perf_counter()
+
+    def compiling() -> None:  # once the recording's checks have passed, before the rollout compiles
+        nonlocal t0
+        print("compiling the evaluation rollout...", file=sys.stderr, flush=True)
+        t0 = time.perf_counter()
+
+    summary = record.record(policy, args.out, episodes=args.episodes, mode=args.mode,
+                            camera=args.camera, width=args.width, height=args.height,
+                            fps=args.fps, max_steps=args.max_steps, seed=args.seed,
+                            force=args.force, progress=not args.no_progress, before_rollout=compiling)
+    print(f"compiled and ran the evaluation rollout in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     if summary.get("note"):
         print(f"note: {summary['note']}", file=sys.stderr)
     returns = " ".join(f"{r:.2f}" for r in summary["returns"])

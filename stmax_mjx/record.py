@@ -35,6 +35,7 @@ import sys
 import tempfile
 import time
 import warnings
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -211,8 +212,10 @@ def _policy_stats(extras: dict[str, np.ndarray], lengths: np.ndarray) -> dict[st
 def record(policy: Policy, out: pathlib.Path | str, *, episodes: int = 1, mode: str = "mean",
            camera: int | str | None = None, width: int = 320, height: int = 240,
            fps: float | None = None, max_steps: int | None = None, seed: int = 0,
-           force: bool = False, progress: bool = True) -> dict[str, Any]:
-    """Roll out ``episodes`` episodes of at most ``max_steps`` steps on MJX and write ``out``.
+           force: bool = False, progress: bool = True,
+           before_rollout: Callable[[], None] | None = None) -> dict[str, Any]:
+    """Roll out ``episodes`` episodes of at most ``max_steps`` steps on MJX and write ``out``
+    (``before_rollout``: called once every check has passed, before the rollout compiles).
 
     ``trajectory.npz`` (E episodes, T = the steps rolled out, padded beyond each episode's length):
 
@@ -241,6 +244,8 @@ def record(policy: Policy, out: pathlib.Path | str, *, episodes: int = 1, mode: 
     frames = None
     try:
         frames = Frames(policy, width, height, camera)  # checks the GL backend
+        if before_rollout is not None:
+            before_rollout()
         t0 = time.perf_counter()
         fn = rollout_fn(policy, ran, steps, collect=True)
         roll = jax.device_get(fn(policy.params, episode_keys(seed, episodes)))
