@@ -16,7 +16,10 @@ a base shape (K = 32 root candidates, depth 1, 4 edge steps, beta 1):
     depth      [32, 4], [32, 4, 2]                 (4 edge steps)
     beta       0.01, 0.1, 1, 10, 100               (the base shape; beta near 0: a uniform choice)
 
-``--grid small`` is a 2-row grid for checking the script. Rows with the same shape share one
+``--grid core`` is the policy alone, K = 32 with 1 and with 4 edge steps (for the other modes:
+``--mode argmax`` executes the most probable candidate, pure selection by the tree; ``--mode
+sample`` a candidate drawn from the SoftTreeMax distribution). ``--grid small`` is a 2-row grid
+for checking the script. Rows with the same shape share one
 compiled rollout (beta is a parameter, not part of the compiled function). Each row records the
 deterministic return (mode ``mean``: the softmax-weighted mean of the candidates; ``--mode``
 changes it) over ``--episodes`` episodes (mean, std, interquartile mean), the task steps one
@@ -75,6 +78,8 @@ def grid(name: str) -> list[Shape]:
     base = dict(branching=(32,), edge_steps=4, beta=1.0)
     if name == "small":
         return [Shape(), Shape((4,), 2, 1.0, "base")]
+    if name == "core":  # for the other modes: the policy alone, one and four edge steps
+        return [Shape(), Shape((32,), 1, 1.0, "edge_steps"), Shape(**base, factor="base")]
     # cheapest first (a stopped sweep keeps the most rows): the betas share the base's compile
     rows = [Shape(), Shape(**base, factor="base")]
     rows += [Shape((32,), 4, b, "beta") for b in (0.01, 0.1, 10.0, 100.0)]
@@ -161,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--mode", default="mean", choices=["mean", "sample", "argmax"])
     p.add_argument("--seed", type=int, default=0, help="seed of the episodes (stmax eval --seed)")
-    p.add_argument("--grid", default="default", choices=["default", "small"])
+    p.add_argument("--grid", default="default", choices=["default", "core", "small"])
     p.add_argument("--resume", action="store_true", help="keep the rows --out holds, measure the rest")
     p.add_argument("--report", type=pathlib.Path, metavar="FILE", help="table of FILE, nothing run")
     p.add_argument("--plot", type=pathlib.Path, metavar="FILE.png", help="return against task steps")
