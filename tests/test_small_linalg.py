@@ -58,13 +58,14 @@ def test_importing_tasks_installs_nothing_and_the_entry_points_do():
     import subprocess
     import sys
 
+    # `stmax eval` of a missing run: the entry point sets the runtime up, then refuses (no work)
     code = ("import tasks; from tasks import small_linalg; tasks.load('pendulum-swingup'); "
-            "print(small_linalg.installed('cpu')); from stmax_mjx import cli; cli.main(['tasks', '--json']); "
-            "print(small_linalg.installed('cpu'))")
+            "print(small_linalg.installed('cpu')); from stmax_mjx import cli; "
+            "print('rc', cli.main(['eval', 'no-such-run-dir'])); print(small_linalg.installed('cpu'))")
     env = {k: v for k, v in os.environ.items() if k != "STMAX_SMALL_LINALG"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
     lines = out.stdout.strip().splitlines()
-    assert lines[0] == "False" and lines[-1] == "True", out.stdout
+    assert lines[0] == "False" and lines[-2] == "rc 2" and lines[-1] == "True", out.stdout
 
 
 def test_cpu_has_small_lowerings_in_the_test_session():
