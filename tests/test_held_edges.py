@@ -162,12 +162,13 @@ def test_pruning_priorities_use_the_discount_of_the_held_path():
 
 def test_policy_scales_logits_by_the_horizon_and_executes_one_step():
     """A TreePolicy with edge_steps m: its logits are beta (gamma^-H R + W) averaged per candidate
-    (C, every leaf alive) with H = depth x m, the executed action reaches task.step's state, and a
-    decision costs edges x m task steps in training (+1 in evaluation)."""
-    m = 2
-    cfg = config.load("cartpole-swingup", preset="cpu", overrides=[
+    (C) with H = depth x m, the executed action reaches task.step's state, and a decision costs
+    edges x m task steps in training (+1 in evaluation). One expansion, compiled once (pendulum:
+    the cheapest physics to compile)."""
+    m, name = 2, "pendulum-swingup"
+    cfg = config.load(name, preset="cpu", overrides=[
         "tree.depth=2", "tree.branching=[3,2]", f"tree.edge_steps={m}", "env.num_envs=4"])
-    task = _task("cartpole-swingup")
+    task = _task(name)
     policy = policies.make(cfg, task)
     assert policy.shape.horizon == 4
     assert policy.training_task_steps_per_decision == (3 + 6) * m
@@ -179,17 +180,15 @@ def test_policy_scales_logits_by_the_horizon_and_executes_one_step():
     @jax.jit
     def run(key):
         out = policy.act(params, stats, states.obs, states, key, "sample")
-        tree, logits, _ = policy._tree_and_logits(params, stats, states, jax.random.split(key)[0])
-        return out, tree, logits
+        tree = out.record["tree"]  # leaf observations normalised, as the logits saw them
+        return out, policy.leaf_score(params, tree.leaf_obs), jax.vmap(task.step)(states, out.action)
 
-    out, tree, logits = jax.device_get(run(jax.random.key(5)))
-    stepped = jax.device_get(jax.jit(jax.vmap(task.step))(states, jnp.asarray(out.action)))
+    out, w, stepped = jax.device_get(run(jax.random.key(5)))
+    tree, logits = out.record["tree"], out.record["logits"]
     np.testing.assert_allclose(out.next_state.obs, stepped.obs, rtol=1e-5, atol=1e-5)
-    w = np.asarray(jax.device_get(jax.jit(lambda o: policy.leaf_score(params, o))(tree.leaf_obs)),
-                   np.float64)
     beta, gamma = float(np.exp(params["log_beta"])), cfg.ppo.gamma
     ret = np.asarray(tree.partial_return, np.float64)
-    x = beta * (gamma**-4 * ret + np.where(np.asarray(tree.alive), w, 0.0))
+    x = beta * (gamma**-4 * ret + np.where(np.asarray(tree.alive), np.asarray(w, np.float64), 0.0))
     for e in range(4):
         for k in range(3):
             sel = np.asarray(tree.leaf_candidate[e]) == k
