@@ -578,12 +578,12 @@ def lookahead(results: pathlib.Path) -> str:
         if e.get("note"):
             src.note = f"{src.note} {e['note']}".strip()
         ref = srcs.ref(src)
-        rows += [[ref, r["task"], r["factor"], r["shape"], str(r["task_steps_per_decision"]),
+        rows += [[ref, r["task"], r["mode"], r["factor"], r["shape"], str(r["task_steps_per_decision"]),
                   f"{r['lookahead_s']:.2f}", f"{r['return_mean']:.1f} ± {r['return_std']:.1f}",
                   f"{r['return_iqm']:.1f}"] for r in data]
     return block_text(srcs, markdown_table(
-        ["cmd", "task", "factor", "tree at evaluation (K, edge steps m, beta)", "task steps / decision",
-         "look-ahead (s)", "return (mean ± std over episodes)", "IQM"], rows))
+        ["cmd", "task", "mode", "factor", "tree at evaluation (K, edge steps m, beta)",
+         "task steps / decision", "look-ahead (s)", "return (mean ± std over episodes)", "IQM"], rows))
 
 
 def learning_gpu_depth0(results: pathlib.Path) -> str:
