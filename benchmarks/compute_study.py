@@ -12,7 +12,8 @@ names each task's tree shape and edge steps):
                  env step: the same iterations and updates as the tree arms, and their task steps
     tree-m1      the task's tree shape with one control step per edge, B env steps
     tree-m       the same shape with the task's edge steps m, B env steps
-    tree-random  tree-m with beta fixed at 0.001 (a near-uniform choice among the candidates)
+    tree-random  tree-m with beta fixed at 0.001 (a near-uniform choice among the candidates; its
+                 deterministic evaluation, mode mean, executes the plain average of the candidates)
     ppo+tree     the ppo arm's final parameters planning with tree-m's shape at evaluation only (the
                  run's actor as proposal, its critic as leaf, beta 1; no training of its own)
 
