@@ -29,7 +29,7 @@ import pathlib
 import sys
 
 from tests.multidevice_runs import _FLAGS as _FLAGS4
-from tests.multidevice_runs import DEPTH0, NO_EVAL
+from tests.multidevice_runs import DEPTH0, NO_EVAL, start_jax
 
 REF = [*DEPTH0, "train.devices=4"]
 SHORT = [*NO_EVAL, "train.devices=4"]
@@ -39,17 +39,10 @@ def main(argv: list[str]) -> None:
     mode, out = argv[0], pathlib.Path(argv[1])
     flags = _FLAGS4 if mode not in ("mp", "cli") else _FLAGS4.replace("device_count=4",
                                                                        "device_count=2")
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()
+    start_jax(flags)
     import jax
 
-    cache = os.environ.get("STMAX_TEST_JAX_CACHE")
-    if cache:
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    from stmax_mjx import config, distributed, runtime
-
-    runtime.setup()
+    from stmax_mjx import config, distributed
     if mode == "cli":
         if os.environ.get("STMAX_TEST_DIE_AFTER_GATHER") == "1":
             gather = distributed.gather

@@ -45,9 +45,11 @@ BAD = [("d0-envs6-n4", [*DEPTH0, "env.num_envs=6", "train.num_seeds=1"], 4),
        ("d0-n8", DEPTH0, 8)]
 
 
-def main(out: pathlib.Path) -> None:
-    # Before JAX creates its CPU client; set here, not on import (tests import the configs above).
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FLAGS}".strip()
+def start_jax(flags: str) -> None:
+    """A child's JAX: ``flags`` added to XLA_FLAGS before JAX creates its CPU client (set here, not on
+    import: tests import the configs above), the test run's persistent compilation cache
+    (``STMAX_TEST_JAX_CACHE``) where given, and the runtime set-up of the entry points."""
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()
     import jax
 
     cache = os.environ.get("STMAX_TEST_JAX_CACHE")
@@ -58,6 +60,12 @@ def main(out: pathlib.Path) -> None:
     from stmax_mjx import runtime
 
     runtime.setup()
+
+
+def main(out: pathlib.Path) -> None:
+    start_jax(_FLAGS)
+    import jax
+
     from stmax_mjx import config, sharding, train
 
     assert jax.device_count() == DEVICES, jax.devices()

@@ -148,7 +148,7 @@ def test_learning_table_shows_the_sample_and_tree_free_returns(capsys):
 
 
 def test_commands_of_undistilled_tree_runs_pin_distillation_off():
-    """A results block's command reproduces its runs with today's defaults: the manifests record
+    """A results block's command reproduces its runs with the current defaults: the manifests record
     tree runs trained at distill_coef 0 (the default then) with ``tree.distill_coef=0``."""
     # the committed undistilled tree runs' commands, as rendered, pin it; the distilled ones do not
     docs = (ROOT / "docs" / "learning.md").read_text()

@@ -8,7 +8,7 @@ processes, CPU, gloo collectives, a free port, a timeout each).
 * Training (`tests/distributed_runs.py`, the tiny config of tests/multidevice_runs.py): 2 processes
   x 2 simulated devices train what 1 process x 4 devices trains (every record and the final
   checkpoint to float tolerance, as tests/test_sharding.py compares), and a run resumes across
-  process counts (2 -> 1 and 1 -> 2). The children share this session's persistent compilation
+  process counts (2 -> 1 and 1 -> 2). The children share the test run's persistent compilation
   cache (tests/conftest.py): warm, the three phases take about 5 minutes on 2 busy cores.
 """
 
