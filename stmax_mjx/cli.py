@@ -26,6 +26,12 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
     return 0
 
 
+def _several(args: argparse.Namespace) -> bool:
+    """Whether ``stmax train`` was asked to join a multi-process run."""
+    return bool(getattr(args, "distributed", None)) or any(
+        getattr(args, k, None) is not None for k in ("coordinator", "num_processes", "process_id"))
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     import dataclasses
     import pathlib
@@ -35,9 +41,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     from stmax_mjx import config, distributed, runs, sharding, train, variance
 
-    several = args.distributed or any(v is not None for v in (args.coordinator, args.num_processes,
-                                                                 args.process_id))
-    if several:  # before anything creates JAX's backend
+    if _several(args):  # before anything creates JAX's backend
         distributed.initialize(args.coordinator, args.num_processes, args.process_id,
                                auto=args.distributed == "auto", timeout=args.distributed_timeout)
     main = distributed.is_main()
@@ -387,5 +391,22 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry(argv: list[str] | None = None) -> int:
+    """The ``stmax`` program: `main`, except that a process of a multi-process ``stmax train``
+    runs as the child of a supervising parent (`stmax_mjx.supervise`: one line where JAX ends the
+    process because the coordinator died). The child re-runs this process's command line."""
+    from stmax_mjx import supervise
+
+    argv = sys.argv[1:] if argv is None else argv
+    if not supervise.supervised():
+        try:
+            args = build_parser().parse_args(argv)
+        except SystemExit as e:  # --help, or a usage error: argparse has printed it
+            return int(e.code or 0)
+        if args.func is _cmd_train and _several(args):
+            return supervise.run()
+    return main(argv)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(entry())

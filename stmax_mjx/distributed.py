@@ -28,12 +28,16 @@ Faults end every process with one line:
   serves it), every other process prints one line (`stopped_line`) and exits with code 2, before
   JAX's own heartbeat deadline (set 60 s later) aborts it with a stack trace. The line names the
   newest checkpoint (`note_checkpoint`). A collective that fails because its peer died (gloo's
-  ``Connection reset by peer``) waits for the watchdog's verdict (`peers_checked`). Not handled:
-  where process 0 itself dies, JAX's client in every other process sees its coordination service
-  gone at once and aborts (``Terminating process because the JAX distributed service detected
-  fatal errors``, exit code 134): this JAX version lets Python replace that abort only through the
-  client's ``missed_heartbeat_callback``, which jax.distributed.initialize does not expose and
-  which fails to convert its status (``std::bad_cast``) when given directly. Checkpoints are
+  ``Connection reset by peer``) waits for the watchdog's verdict (`peers_checked`);
+* process 0 itself dies: JAX's client in every other process sees its coordination service gone
+  at once and aborts the process (``Terminating process because the JAX distributed service
+  detected fatal errors``, SIGABRT) before any watchdog can speak (this JAX version lets Python
+  replace that abort only through the client's ``missed_heartbeat_callback``, which
+  jax.distributed.initialize does not expose and which fails to convert its status,
+  ``std::bad_cast``, when given directly). The ``stmax`` command therefore runs each process of
+  a multi-process run under a parent (`stmax_mjx.supervise`) that replaces JAX's dying output
+  with one line (the run directory and newest checkpoint from the child's status file, which
+  `_start_watchdog` and `note_checkpoint` keep) and exits with code 2. Checkpoints are
   written atomically (`stmax_mjx.checkpoint.save`): a process ended mid-save leaves only a
   temporary file that `stmax_mjx.checkpoint.list_checkpoints` ignores, never a half-written one.
 """
@@ -53,11 +57,12 @@ from typing import Any
 
 import numpy as np
 
+from stmax_mjx import supervise
 from stmax_mjx.config import ConfigError
 
 DEFAULT_TIMEOUT = 120  # seconds: joining, heartbeats, shutdown
 JOIN_EXIT_CODE = 2
-EXIT_CODE = 2  # every fault of a multi-process run
+EXIT_CODE = supervise.EXIT_CODE  # every fault of a multi-process run
 JAX_GRACE = 60  # seconds JAX's own deadlines (join, heartbeat, shutdown) come after ours
 _KV = "stmax_mjx/"  # our keys in JAX's coordination key-value store
 
@@ -218,6 +223,8 @@ class _Watchdog:
                         self.done.add(int(p))
                     elif kind == "checkpoint" and self.index != 0:
                         directory, it = json.loads(value)
+                        if self.run != (directory, it):
+                            supervise.write_status(run=[directory, it])
                         self.run = (directory, it)
             time.sleep(self.interval)
 
@@ -263,6 +270,7 @@ class _Watchdog:
         if self.index == 0:  # the others learn process 0's (`_beat`)
             with self.lock:
                 self.run = (directory, iteration)
+            supervise.write_status(run=[directory, iteration])
             with contextlib.suppress(Exception):
                 self.client.key_value_set(f"{_KV}checkpoint", json.dumps([directory, iteration]),
                                           allow_overwrite=True)
@@ -291,6 +299,7 @@ def _start_watchdog(timeout: float) -> None:
                           jax.process_count(), timeout)
     _watchdog.start()
     atexit.register(_watchdog.exit)
+    supervise.write_status(index=jax.process_index(), count=jax.process_count(), timeout=timeout)
 
 
 @contextlib.contextmanager

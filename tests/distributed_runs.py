@@ -13,9 +13,10 @@ the envs split; 4 iterations, checkpoints every 2):
 * ``mp``: ``a`` as ``ref``; ``b`` as ``c``; then ``c`` resumed to the end (1 process -> 2);
 * ``resume``: ``b`` resumed to the end (2 processes -> 1).
 
-``cli`` runs the command line (`stmax_mjx.cli.main`); with ``STMAX_TEST_DIE_AFTER_GATHER=1`` in its
-environment the process ends itself (``os._exit(9)``, no cleanup) right after its first gather of
-the state for a checkpoint (`distributed.gather`): a process that dies mid-run (tests only).
+``cli`` runs the command line as the ``stmax`` program does (`stmax_mjx.cli.entry`: a supervising
+parent, whose child re-runs this command); with ``STMAX_TEST_DIE_AFTER_GATHER=N`` (N > 0) in its
+environment the child ends itself (``os._exit(9)``, no cleanup) right after its N-th gather of the
+state for a checkpoint (`distributed.gather`): a process that dies mid-run (tests only).
 
 Process 1 is given the run directories under ``OUT_DIR/p1-never/`` (it must write nothing: the test
 checks that folder never exists). Each process writes ``OUT_DIR/<mode>-<pid>.json``: the summaries.
@@ -44,20 +45,23 @@ def main(argv: list[str]) -> None:
 
     from stmax_mjx import config, distributed
     if mode == "cli":
-        if os.environ.get("STMAX_TEST_DIE_AFTER_GATHER") == "1":
-            gather = distributed.gather
+        die_after = int(os.environ.get("STMAX_TEST_DIE_AFTER_GATHER") or 0)
+        if die_after and os.environ.get("STMAX_SUPERVISED"):  # in the child of `stmax`'s parent
+            gather, gathers = distributed.gather, []
 
             def gather_then_die(tree):
                 whole = gather(tree)
-                print("distributed_runs: this process dies now (os._exit(9))", file=sys.stderr,
-                      flush=True)
-                os._exit(9)
+                gathers.append(1)
+                if len(gathers) == die_after:
+                    print("distributed_runs: this process dies now (os._exit(9))",
+                          file=sys.stderr, flush=True)
+                    os._exit(9)
                 return whole
 
             distributed.gather = gather_then_die
         from stmax_mjx import cli
 
-        sys.exit(cli.main(argv[1:]))
+        sys.exit(cli.entry(argv[1:]))  # supervised, as `stmax` is: the child re-runs this command
     pid = 0
     if mode == "mp":
         port, pid = argv[2], int(argv[3])

@@ -88,43 +88,56 @@ def test_mismatched_configs(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
-def test_process_dies_mid_run(tmp_path):
-    """Process 1 of 2 ends itself (``os._exit(9)``) right after the gather of its first checkpoint
-    (iteration 1, tests/distributed_runs.py): process 0, whose next collective fails ("connection
-    reset by peer"), ends within --distributed-timeout (10 s) + a margin of its death with exit code
-    2 and one last line naming process 1 and the newest checkpoint (no traceback, nothing of JAX's
-    after it); every checkpoint listed in the run directory loads."""
-    from stmax_mjx import checkpoint, distributed
+@pytest.mark.parametrize("dies", [1, 0])
+def test_process_dies_mid_run(tmp_path, dies):
+    """One process of 2 ends itself (``os._exit(9)``) right after a gather of the state for a
+    checkpoint (tests/distributed_runs.py), the other ends within --distributed-timeout (10 s) + a
+    margin of its death with exit code 2 and one last line naming the process that died and the
+    newest checkpoint (no traceback, nothing of JAX's after it); every checkpoint listed in the
+    run directory loads.
+
+    * process 1 dies at its first gather (iteration 1): process 0, whose next collective fails
+      ("connection reset by peer"), ends through its watchdog (`distributed.stopped_line`);
+    * process 0, the coordinator, dies at its second gather (iteration 2, after writing
+      checkpoint 1): JAX aborts process 1 at once (its coordination service is gone); its
+      supervising parent (`stmax_mjx.supervise`) prints the line instead of JAX's."""
+    from stmax_mjx import checkpoint, distributed, supervise
 
     port, run, timeout_s = _free_port(), tmp_path / "run", 10
+    lives = 1 - dies
     argv = ["train", "cartpole-balance", "--out", str(run), "--preset", "none", "--no-progress",
             "--coordinator", f"localhost:{port}", "--num-processes", "2", "--distributed-timeout",
             str(timeout_s), "--set", *DEPTH0, "eval.every=0", "train.checkpoint_every=1",
             "train.devices=4"]
     procs = [subprocess.Popen([sys.executable, "-m", "tests.distributed_runs", "cli", *argv,
                                "--process-id", str(pid)], cwd=ROOT,
-                              env={**_env(), "STMAX_TEST_DIE_AFTER_GATHER": str(pid)},
+                              env={**_env(), "STMAX_TEST_DIE_AFTER_GATHER":
+                                   str(2 - pid if pid == dies else 0)},
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for pid in (0, 1)]
     try:
-        _, err1 = procs[1].communicate(timeout=900)
+        _, err_dead = procs[dies].communicate(timeout=900)
         died = time.perf_counter()
-        _, err0 = procs[0].communicate(timeout=timeout_s + 60)
+        _, err = procs[lives].communicate(timeout=timeout_s + 60)
         ended = time.perf_counter()
     finally:
         for p in procs:
             if p.poll() is None:
                 p.kill()
                 p.communicate()
-    assert procs[1].returncode == 9, err1[-3000:]
-    assert procs[0].returncode == distributed.EXIT_CODE, err0[-3000:]
-    assert ended - died < timeout_s + 30, (ended - died, err0[-3000:])
-    lines = [line for line in err0.splitlines() if line.strip()]
-    print(f"process 0 ended {ended - died:.1f} s after process 1 died; its last lines:",
+    assert procs[dies].returncode == 9, err_dead[-3000:]
+    assert procs[lives].returncode == distributed.EXIT_CODE, err[-3000:]
+    assert ended - died < timeout_s + 30, (ended - died, err[-3000:])
+    lines = [line for line in err.splitlines() if line.strip()]
+    print(f"process {lives} ended {ended - died:.1f} s after process {dies} died; its last lines:",
           *lines[-3:], sep="\n")
-    want = distributed.stopped_line([1], 0, 2, timeout_s, (str(run), 1))
-    assert lines[-1] == want, err0[-3000:]
-    assert "Traceback" not in err0 and "Terminating process" not in err0, err0[-3000:]
+    if dies == 1:
+        want = distributed.stopped_line([1], 0, 2, timeout_s, (str(run), 1))
+    else:
+        want = supervise.coordinator_gone_line({"index": 1, "count": 2, "run": [str(run), 1]})
+    assert lines[-1] == want, err[-3000:]
+    for jax_line in ("Traceback", "Terminating process", "Check failure", "coordination service"):
+        assert jax_line not in err, err[-3000:]
     found = checkpoint.list_checkpoints(run / "checkpoints")
     assert [int(p.name[5:13]) for p in found] == [1], found
     for path in found:
