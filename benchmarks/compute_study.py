@@ -2,7 +2,7 @@
 
     python benchmarks/compute_study.py cartpole-swingup --out DIR [--seeds 10] [--plan]
     python benchmarks/compute_study.py cartpole-swingup --out DIR --arms ppo,tree-m1
-    python benchmarks/compute_study.py --report DIR [--json FILE]
+    python benchmarks/compute_study.py --report --out DIR [--json FILE]
 
 Arms of a task (every arm ``--seeds`` vmapped seeds, the CPU preset unless ``--preset``; `ARMS`
 names each task's tree shape and edge steps):
@@ -17,15 +17,19 @@ names each task's tree shape and edge steps):
     ppo+tree     the ppo arm's final parameters planning with tree-m's shape at evaluation only (the
                  run's actor as proposal, its critic as leaf, beta 1; no training of its own)
 
-Each arm is one run directory ``DIR/<task>-<arm>/`` (resumable: an arm cut short goes on from its
-checkpoint when the command runs again, a complete one is reused; ``--force`` retrains). ``--plan``
-prints the arms, their env steps, task steps and commands, and trains nothing.
+Each trained arm is one run directory ``DIR/<task>-<arm>/`` (resumable: an arm cut short goes on
+from its checkpoint when the command runs again, a complete one is reused; ``--force`` retrains);
+``ppo+tree`` evaluates after the training arms and caches its returns in
+``DIR/<task>-ppo+tree.json``. ``--plan`` prints the arms, their env steps, task steps and commands,
+and trains nothing.
 
 ``--report`` reads every arm in DIR and compares each with PPO at equal env steps (the ppo arm) and
 at equal task steps (ppo-wide's evaluation at the arm's task-step budget), per task: the
 interquartile mean over seeds of the final deterministic evaluation return with a 95% stratified
 bootstrap interval, and the probability of improvement P(arm > PPO) with its interval, both from
-`rliable`. A comparison whose intervals overlap is marked as not separated.
+`rliable`. A comparison whose intervals overlap is marked as not separated. A second table does
+the same with the stochastic evaluations (mode ``sample``: actions drawn from the policy) of the
+trained arms; ``tree-random``'s sample mode draws one of its candidates near-uniformly.
 """
 
 from __future__ import annotations
@@ -47,8 +51,8 @@ from stmax_mjx import config, runs, train  # noqa: E402
 
 # Per task: env-step budget B, the tree shape and its edge steps.
 ARMS: dict[str, dict[str, Any]] = {
-    "cartpole-swingup": {"budget": 163_840, "branching": [32], "edge_steps": 4},
-    "pendulum-swingup": {"budget": 204_800, "branching": [32], "edge_steps": 4},
+    "cartpole-swingup": {"budget": 163_840, "branching": [8], "edge_steps": 4},
+    "pendulum-swingup": {"budget": 204_800, "branching": [8], "edge_steps": 4},
     "cheetah-run": {"budget": 122_880, "branching": [16], "edge_steps": 2},
     "walker-walk": {"budget": 40_960, "branching": [16], "edge_steps": 2},
 }
@@ -96,12 +100,12 @@ def run_dir(out: pathlib.Path, task: str, arm: str) -> pathlib.Path:
 # -- scores ------------------------------------------------------------------------------------------
 
 
-def per_seed_at(d: pathlib.Path, axis: str | None = None, budget: float | None = None
-                ) -> np.ndarray | None:
-    """Per-seed deterministic evaluation returns of run ``d``: its final evaluation, or with
-    ``axis``/``budget`` the last at or before ``budget`` on ``axis`` (`learning.VIEWS`); None where
-    the run has not reached it."""
-    c = learning.curve(d)
+def per_seed_at(d: pathlib.Path, axis: str | None = None, budget: float | None = None,
+                mode: str = "mean") -> np.ndarray | None:
+    """Per-seed evaluation returns (``mode`` mean: deterministic, sample: stochastic) of run ``d``:
+    its final evaluation, or with ``axis``/``budget`` the last at or before ``budget`` on ``axis``
+    (`learning.VIEWS`); None where the run has not reached it."""
+    c = learning.curve(d, mode)
     if not c["mean"]:
         return None
     if axis is None:
@@ -158,16 +162,19 @@ def improvement(x: np.ndarray, y: np.ndarray, reps: int) -> tuple[float, float, 
     return float(point["x,y"]), float(lo), float(hi)
 
 
-def report(out: pathlib.Path, episodes: int, reps: int) -> dict[str, Any]:
-    """Every task's comparison table (see the module docstring)."""
+def report(out: pathlib.Path, episodes: int, reps: int, mode: str = "mean") -> dict[str, Any]:
+    """Every task's comparison table (see the module docstring) of the ``mode`` evaluations (mean:
+    deterministic; sample: stochastic, the trained arms only)."""
     tasks = [t for t in ARMS if any(run_dir(out, t, a).is_dir() for a in TRAINED)]
-    doc: dict[str, Any] = {"tasks": {}}
+    doc: dict[str, Any] = {"mode": mode, "tasks": {}}
     for task in tasks:
         ppo_dir, wide_dir = run_dir(out, task, "ppo"), run_dir(out, task, "ppo-wide")
         rows = []
         for arm in ARM_NAMES:
             d = run_dir(out, task, arm)
             if arm == "ppo+tree":
+                if mode != "mean":
+                    continue
                 s = tree_at_eval_scores(out, task, episodes)
                 c = learning.curve(ppo_dir) if ppo_dir.is_dir() else {"env_steps": []}
                 env_steps = c["env_steps"][-1] if c["env_steps"] else None
@@ -175,16 +182,17 @@ def report(out: pathlib.Path, episodes: int, reps: int) -> dict[str, Any]:
             else:
                 if not (d / "config.yaml").is_file():
                     continue
-                s = per_seed_at(d)
-                c = learning.curve(d)
+                s = per_seed_at(d, mode=mode)
+                c = learning.curve(d, mode)
                 env_steps = c["env_steps"][-1] if c["env_steps"] else None
                 task_steps = c["task_steps"][-1] if c["task_steps"] else None
             if s is None:
                 continue
             row = {"arm": arm, "env_steps": env_steps, "task_steps": task_steps, "seeds": len(s),
                    "per_seed": s.tolist()}
-            base_env = per_seed_at(ppo_dir) if arm not in ("ppo", "ppo-wide") and ppo_dir.is_dir() else None
-            base_task = (per_seed_at(wide_dir, "task_steps", task_steps)
+            base_env = (per_seed_at(ppo_dir, mode=mode)
+                        if arm not in ("ppo", "ppo-wide") and ppo_dir.is_dir() else None)
+            base_task = (per_seed_at(wide_dir, "task_steps", task_steps, mode)
                          if arm not in ("ppo", "ppo-wide", "ppo+tree") and wide_dir.is_dir() else None)
             for view, base in (("env", base_env), ("task", base_task)):
                 if base is None or len(base) != len(s):
@@ -202,8 +210,10 @@ def report(out: pathlib.Path, episodes: int, reps: int) -> dict[str, Any]:
 
 def format_report(doc: dict[str, Any]) -> str:
     lines = []
+    what = {"mean": "deterministic", "sample": "stochastic"}.get(doc.get("mode", "mean"), doc.get("mode"))
     for task, rows in doc["tasks"].items():
-        lines += [f"### {task}", "", "| arm | seeds | env steps | task steps | IQM [95% CI] | "
+        lines += [f"### {task} ({what} evaluation)", "",
+                  "| arm | seeds | env steps | task steps | IQM [95% CI] | "
                   "vs PPO, equal env steps: PPO IQM, P(arm > PPO) | vs PPO, equal task steps |",
                   "|---|---|---|---|---|---|---|"]
         for r in rows:
@@ -229,7 +239,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("tasks", nargs="*", help=f"tasks among {', '.join(ARMS)}")
     p.add_argument("--out", type=pathlib.Path, required=True, help="study folder (one run per arm)")
     p.add_argument("--seeds", type=int, default=10)
-    p.add_argument("--arms", default=",".join(TRAINED), help="comma-separated trained arms")
+    p.add_argument("--arms", default=",".join(ARM_NAMES),
+                   help="comma-separated arms (ppo+tree: after training, needs the ppo arm)")
     p.add_argument("--preset", default="cpu", choices=["cpu", "gpu", "none"])
     p.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
                    help="overrides of every arm (e.g. a smaller budget for a smoke test)")
@@ -247,19 +258,26 @@ def main(argv: list[str] | None = None) -> int:
     if args.report:
         if not args.out.is_dir():
             p.error(f"--out {args.out} does not exist")
-        doc = report(args.out, args.episodes, args.reps)
-        print(format_report(doc))
+        docs = {m: report(args.out, args.episodes, args.reps, m) for m in ("mean", "sample")}
+        print("\n".join(format_report(d) for d in docs.values()))
         if args.json:
-            args.json.write_text(json.dumps(doc, indent=2))
+            args.json.write_text(json.dumps({"modes": docs}, indent=2))
         return 0
     unknown = sorted(set(args.tasks) - set(ARMS))
     if not args.tasks or unknown:
         extra = f" (unknown: {', '.join(unknown)})" if unknown else ""
         p.error(f"name tasks among {', '.join(ARMS)}{extra}")
     arms = [a for a in args.arms.split(",") if a]
-    bad = sorted(set(arms) - set(TRAINED))
+    bad = sorted(set(arms) - set(ARM_NAMES))
     if bad:
-        p.error(f"--arms: unknown {', '.join(bad)}; trained arms: {', '.join(TRAINED)}")
+        p.error(f"--arms: unknown {', '.join(bad)}; arms: {', '.join(ARM_NAMES)}")
+    plan_tree = "ppo+tree" in arms
+    arms = [a for a in arms if a != "ppo+tree"]
+    if plan_tree and "ppo" not in arms:
+        for t in args.tasks:
+            if not (run_dir(args.out, t, "ppo") / "summary.json").is_file():
+                p.error(f"--arms ppo+tree: {run_dir(args.out, t, 'ppo')} holds no complete ppo "
+                        "run; add ppo to --arms")
     try:  # every config and run directory is checked before anything trains
         jobs = [(t, a, arm_config(t, a, args.seeds, args.preset, args.set, args.budget))
                 for t in args.tasks for a in arms]
@@ -280,6 +298,11 @@ def main(argv: list[str] | None = None) -> int:
             continue
         train.train(cfg, d, force=action == "train", resume=action == "resume", progress=True,
                     hooks=variance.hooks(cfg))
+    if plan_tree:
+        for t in args.tasks:
+            s = tree_at_eval_scores(args.out, t, args.episodes)
+            print(f"[study] {t} ppo+tree: mean return per seed {np.round(s, 1).tolist()}",
+                  file=sys.stderr)
     return 0
 
 

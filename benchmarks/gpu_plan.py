@@ -14,6 +14,11 @@ files). Running the plan again with the unpacked folder in place goes on where i
 and ``--seeds`` replace every job's (a quick check of a plan; its runs are not the plan's).
 ``RUNS/plan.json`` keeps, over the calls on one folder, each job's status and its learning.py
 arguments as run.
+
+The ``compute`` plans are `compute_study.py`'s equal-compute study (CPU preset; ``compute-gpu``: the
+GPU preset), one job per task and arm, all writing into ``RUNS/study`` (resumable the same way);
+tabulate it with ``compute_study.py --report --out RUNS/study``. Jobs that share a device share its
+wall-clock: compare such runs at equal env steps and task steps, not in seconds.
 """
 
 from __future__ import annotations
@@ -76,6 +81,22 @@ def undistilled(jobs: list[tuple[str, list[str]]]) -> list[tuple[str, list[str]]
     return [(job, distill_off(largs)) for job, largs in jobs]
 
 
+STUDY_TASKS = ("cartpole-swingup", "pendulum-swingup", "cheetah-run", "walker-walk")
+# `compute_study.py` arms, one job each (ppo with its tree-at-evaluation arm), in priority order:
+# every task's ppo and tree-m first, then the arms that compare them.
+STUDY_ARMS = (("ppo", "ppo,ppo+tree"), ("tree-m", "tree-m"), ("ppo-wide", "ppo-wide"),
+              ("tree-m1", "tree-m1"), ("tree-random", "tree-random"))
+
+
+def _study_jobs(preset: str) -> list[tuple[str, list[str]]]:
+    """The equal-compute study (`compute_study.py`, 10 seeds) as one job per task and arm; every
+    job writes its arm into ``RUNS/study/``."""
+    return [(f"{task}-{name}", [STUDY, task, "--arms", arms, "--preset", preset])
+            for name, arms in STUDY_ARMS for task in STUDY_TASKS]
+
+
+STUDY = "compute_study.py"  # a job whose arguments start with this runs that script, not learning.py
+
 # name -> [(job, learning.py arguments)], in priority order.
 PLANS: dict[str, list[tuple[str, list[str]]]] = {
     "estimators": undistilled([
@@ -106,6 +127,8 @@ PLANS: dict[str, list[tuple[str, list[str]]]] = {
           for d, n, every in runs],
     ]),
     "distill": _distill_jobs(),  # docs/benchmarks.md, "Distillation and the tree-free policy"
+    "compute": _study_jobs("cpu"),  # docs/learning.md, "Equal compute" (the CPU preset's configs)
+    "compute-gpu": _study_jobs("gpu"),  # the same study at the GPU configs (2048 envs per seed)
     "smoke": [  # a few seconds on a CPU: checks the plan machinery
         ("tiny", ["pendulum-swingup", "--preset", "cpu", "--seeds", "1", "--steps", "2048",
                   "--depths", "0", "--set", "eval.every=0", "network.policy_hidden=[8]",
@@ -114,10 +137,20 @@ PLANS: dict[str, list[tuple[str, list[str]]]] = {
 }
 
 
+def command(largs: list[str], runs: pathlib.Path, name: str) -> list[str]:
+    """The job's command line: `compute_study.py` into ``RUNS/study`` or `learning.py` into
+    ``RUNS/<job>``."""
+    if largs and largs[0] == STUDY:
+        return [sys.executable, str(HERE / STUDY), *largs[1:], "--out", str(runs / "study")]
+    return [sys.executable, str(HERE / "learning.py"), *largs, "--out", str(runs / name)]
+
+
 def override(largs: list[str], steps: int | None, seeds: int | None) -> list[str]:
-    """``largs`` with ``--steps`` and ``--seeds`` replaced (or added) where given."""
+    """``largs`` with ``--steps`` and ``--seeds`` replaced (or added) where given (a study job:
+    ``--budget`` for ``--steps``)."""
     out = list(largs)
-    for flag, value in (("--steps", steps), ("--seeds", seeds)):
+    study = bool(out) and out[0] == STUDY
+    for flag, value in (("--budget" if study else "--steps", steps), ("--seeds", seeds)):
         if value is None:
             continue
         if flag in out:
@@ -172,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         while pending and len(running) < args.parallel:
             name, largs = pending.pop(0)
             log = open(runs / f"{name}.log", "a")  # noqa: SIM115 (closed when the job ends)
-            cmd = [sys.executable, str(HERE / "learning.py"), *largs, "--out", str(runs / name)]
+            cmd = command(largs, runs, name)
             log.write(f"$ {' '.join(cmd)}\n")
             log.flush()
             running[name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log)
@@ -200,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
                 status[name] = "not started"
             pending.clear()
     for name, _ in jobs:
-        folder = runs / name
+        folder = runs / name  # (a study job's arm is in RUNS/study: compute_study.py --report)
         if folder.is_dir() and any((d / "config.yaml").is_file() for d in folder.iterdir()):
             with open(runs / f"{name}.log", "a") as log:
                 subprocess.run([sys.executable, str(HERE / "learning.py"), "--report", "--out", str(folder)],
