@@ -247,6 +247,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--budget", type=int, help="env-step budget B of every task (default: the task's in ARMS)")
     p.add_argument("--plan", action="store_true", help="print the arms and commands, train nothing")
     p.add_argument("--force", action="store_true", help="retrain arms that exist")
+    p.add_argument("--restart-cut", action="store_true",
+                   help="train again an arm cut short before its first checkpoint (it cannot resume)")
     p.add_argument("--report", action="store_true", help="tabulate DIR, train nothing")
     p.add_argument("--episodes", type=int, default=16, help="episodes per seed of the ppo+tree arm")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap replicates")
@@ -281,7 +283,8 @@ def main(argv: list[str] | None = None) -> int:
     try:  # every config and run directory is checked before anything trains
         jobs = [(t, a, arm_config(t, a, args.seeds, args.preset, args.set, args.budget))
                 for t in args.tasks for a in arms]
-        actions = [learning.plan(cfg, run_dir(args.out, t, a), args.force) for t, a, cfg in jobs]
+        actions = [learning.plan(cfg, run_dir(args.out, t, a), args.force, args.restart_cut)
+                   for t, a, cfg in jobs]
     except (ValueError, config.ConfigError) as e:
         p.error(str(e))
     for (t, a, cfg), action in zip(jobs, actions, strict=True):

@@ -91,7 +91,7 @@ STUDY_ARMS = (("ppo", "ppo,ppo+tree"), ("tree-m", "tree-m"), ("ppo-wide", "ppo-w
 def _study_jobs(preset: str) -> list[tuple[str, list[str]]]:
     """The equal-compute study (`compute_study.py`, 10 seeds) as one job per task and arm; every
     job writes its arm into ``RUNS/study/``."""
-    return [(f"{task}-{name}", [STUDY, task, "--arms", arms, "--preset", preset])
+    return [(f"{task}-{name}", [STUDY, task, "--arms", arms, "--preset", preset, "--restart-cut"])
             for name, arms in STUDY_ARMS for task in STUDY_TASKS]
 
 

@@ -129,10 +129,11 @@ def nothing_measured(run_dir: pathlib.Path) -> bool:
         return False
 
 
-def plan(cfg: config.Config, run_dir: pathlib.Path, force: bool) -> str:
+def plan(cfg: config.Config, run_dir: pathlib.Path, force: bool, restart_cut: bool = False) -> str:
     """What to do with ``run_dir`` for ``cfg``: ``"train"`` (new, nothing measured yet, or
-    ``force``), ``"reuse"`` (complete) or ``"resume"`` (cut short after a checkpoint). Raises
-    ValueError, naming the directory, where going on would lose results or mix configs."""
+    ``force``; with ``restart_cut`` also a run of ``cfg`` cut short before its first checkpoint,
+    which cannot resume), ``"reuse"`` (complete) or ``"resume"`` (cut short after a checkpoint).
+    Raises ValueError, naming the directory, where going on would lose results or mix configs."""
     if force or not run_dir.exists() or nothing_measured(run_dir):
         return "train"
     try:
@@ -150,6 +151,8 @@ def plan(cfg: config.Config, run_dir: pathlib.Path, force: bool) -> str:
     try:
         checkpoint.find(run_dir / "checkpoints")
     except checkpoint.CheckpointError:
+        if restart_cut:
+            return "train"
         raise ValueError(f"{run_dir} holds a run cut short before its first checkpoint; tabulate it "
                          "with --report, or pass --force to retrain it") from None
     return "resume"

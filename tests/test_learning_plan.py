@@ -81,8 +81,11 @@ def test_plan_refuses_what_would_lose_results(tmp_path):
     d = _run_dir(tmp_path, cfg, metrics=True)
     with pytest.raises(ValueError, match="cut short before its first checkpoint"):
         learning.plan(cfg, d, force=False)
+    assert learning.plan(cfg, d, force=False, restart_cut=True) == "train"  # it cannot resume
     with pytest.raises(ValueError, match="another config"):
         learning.plan(_cfg(steps=8192), d, force=False)
+    with pytest.raises(ValueError, match="another config"):
+        learning.plan(_cfg(steps=8192), d, force=False, restart_cut=True)
     (d / "config.yaml").write_text("not: [a config")
     with pytest.raises(ValueError, match="not a readable run"):
         learning.plan(cfg, d, force=False)
