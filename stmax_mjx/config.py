@@ -573,6 +573,9 @@ def validate(cfg: Config, check_memory: bool = True) -> None:
             check_tree_memory(cfg)
 
 
+_DATA_BYTES: dict[str, int] = {}  # task -> bytes of one MJX data
+
+
 def tree_memory_bytes(cfg: Config) -> int:
     """Bytes the tree adds to one iteration, all seeds: the stored context, E x T x (leaves x
     (obs + 3) + candidates x (2 A + 2)) float32 values (with estimator exact and behaviour proposal
@@ -594,9 +597,12 @@ def tree_memory_bytes(cfg: Config) -> int:
     if t.update_leaf == "acting":
         per_decision += shape.num_leaves  # the acting-time leaf scores
     widest = max(w * b for w, b in zip((1, *shape.widths()), shape.branching, strict=False))
-    # shapes only: tracing the reset costs no physics (an eager reset of cheetah settles 200 steps)
-    data = jax.eval_shape(task.reset, jax.random.key(0)).data
-    data_bytes = sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(data))
+    if cfg.task not in _DATA_BYTES:  # traced once per task and process (seconds for some tasks)
+        # shapes only: tracing the reset costs no physics (an eager reset of cheetah settles 200 steps)
+        data = jax.eval_shape(task.reset, jax.random.key(0)).data
+        _DATA_BYTES[cfg.task] = sum(math.prod(x.shape) * x.dtype.itemsize
+                                    for x in jax.tree.leaves(data))
+    data_bytes = _DATA_BYTES[cfg.task]
     stored = 4 * per_decision * cfg.batch_size
     held = shape.num_candidates if cfg.tree.edge_steps > 1 else 0
     expanding = (widest + held) * data_bytes * cfg.env.num_envs
