@@ -208,6 +208,17 @@ def report(out: pathlib.Path, episodes: int, reps: int, mode: str = "mean") -> d
     return doc
 
 
+def trained_on(out: pathlib.Path) -> dict[str, list[str]]:
+    """Per task, the devices (summary.json) its complete arms trained on."""
+    found: dict[str, set[str]] = {}
+    for task in ARMS:
+        for arm in TRAINED:
+            f = run_dir(out, task, arm) / "summary.json"
+            if f.is_file():
+                found.setdefault(task, set()).add(str(json.loads(f.read_text()).get("device")))
+    return {t: sorted(v) for t, v in found.items()}
+
+
 def format_report(doc: dict[str, Any]) -> str:
     lines = []
     what = {"mean": "deterministic", "sample": "stochastic"}.get(doc.get("mode", "mean"), doc.get("mode"))
@@ -263,7 +274,10 @@ def main(argv: list[str] | None = None) -> int:
         docs = {m: report(args.out, args.episodes, args.reps, m) for m in ("mean", "sample")}
         print("\n".join(format_report(d) for d in docs.values()))
         if args.json:
-            args.json.write_text(json.dumps({"modes": docs}, indent=2))
+            from _common import header
+
+            args.json.write_text(json.dumps({**header(argv), "trained_on": trained_on(args.out),
+                                             "arms": ARMS, "modes": docs}, indent=2))
         return 0
     unknown = sorted(set(args.tasks) - set(ARMS))
     if not args.tasks or unknown:

@@ -698,6 +698,66 @@ def headline(results: pathlib.Path) -> str:
                                      "depth 2", "depth 3"], rows)) + "\n"
 
 
+# the equal-compute study's arms (benchmarks/compute_study.py) as the tables name them
+STUDY_ARMS = {"ppo": "PPO", "ppo-wide": "PPO, more envs (the tree's task steps)",
+              "tree-m1": "tree, m = 1", "tree-m": "tree, m", "tree-random": "tree, beta 0.001",
+              "ppo+tree": "PPO + tree at evaluation"}
+
+
+def _iqm(v: Sequence[float]) -> str:
+    return f"{v[0]:.1f} [{v[1]:.1f}, {v[2]:.1f}]"
+
+
+def _versus(v: dict) -> str:
+    """PPO's IQM [CI]; P(arm > PPO) [CI]; "not separated" where the arm's and PPO's intervals overlap."""
+    p = v["p_improvement"]
+    return (f"{_iqm(v['ppo_iqm'])}; {p[0]:.2f} [{p[1]:.2f}, {p[2]:.2f}]"
+            + ("" if v["separated"] else "; not separated"))
+
+
+def _study(results: pathlib.Path, block: str) -> tuple[Sources, list[tuple[Source, dict]]]:
+    srcs, found = Sources(), []
+    for e in some(results, block):
+        data = read_json(results / e.rel)
+        try:
+            src = Source(data["command"], data["device"], data["jax"], data["date"],
+                         data.get("host", ""), e.get("note", ""))
+            data["modes"]["mean"]["tasks"]
+        except KeyError as err:
+            raise ReportError(f"{results / e.rel}: no {err}") from None
+        srcs.ref(src)
+        found.append((src, data))
+    return srcs, found
+
+
+def compute_study(results: pathlib.Path) -> str:
+    """`benchmarks/compute_study.py --report --json`: per task and evaluation mode, every arm's IQM
+    over seeds with its 95% interval, and against PPO at equal env steps (the ppo arm) and at equal
+    task steps (ppo-wide at the arm's task steps): PPO's IQM there and P(arm > PPO), "not
+    separated" where the two intervals overlap."""
+    srcs, found = _study(results, "compute-study")
+    tables = []
+    for src, data in found:
+        ref = srcs.ref(src)
+        for mode, what in (("mean", "deterministic"), ("sample", "stochastic")):
+            for task, rows in data["modes"].get(mode, {}).get("tasks", {}).items():
+                a = data["arms"][task]
+                body = []
+                for r in rows:
+                    cells = [ref, STUDY_ARMS.get(r["arm"], r["arm"]), str(r["seeds"]),
+                             steps(r["env_steps"]), steps(r["task_steps"]), _iqm(r["iqm"])]
+                    for view in ("env", "task"):
+                        v = r.get(f"vs_ppo_{view}")
+                        cells.append("-" if v is None else _versus(v))
+                    body.append(cells)
+                shape = f"K = {'x'.join(map(str, a['branching']))}, m = {a['edge_steps']}"
+                tables.append([f"{task}, {what} evaluation (tree: {shape})", "",
+                               *markdown_table(["cmd", "arm", "seeds", "env steps", "task steps",
+                                                "IQM [95% CI]", "PPO at equal env steps; P(arm > PPO)",
+                                                "PPO at equal task steps; P(arm > PPO)"], body)])
+    return block_text(srcs, *tables)
+
+
 def estimators_gpu(results: pathlib.Path) -> str:
     """The tree's estimators and ablations at the CPU preset, 5 seeds: return by evaluation mode."""
     return _estimator_tables(results, "estimators-gpu", "16")
