@@ -15,6 +15,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks
 
 import compute_study  # noqa: E402
 import lookahead  # noqa: E402
+import report  # noqa: E402
 
 from stmax_mjx import config, runs  # noqa: E402
 
@@ -68,6 +69,23 @@ def test_compute_study_compares_at_equal_env_and_task_steps(tmp_path):
     text = compute_study.format_report(doc)
     assert "not separated" in text and "| tree-m | 10 |" in text
     assert "vs_ppo_env" not in rows["ppo"]
+    # the docs' block renders the JSON that --report --json writes: each cell from the data
+    results = tmp_path / "results"
+    results.mkdir()
+    (results / "study.json").write_text(json.dumps({
+        "device": "cpu", "host": "a CPU", "jax": "0.0", "date": "2026-01-01T00:00:00+00:00",
+        "command": "python benchmarks/compute_study.py --report", "arms": compute_study.ARMS,
+        "modes": {"mean": doc}}))
+    (results / "manifest.json").write_text(json.dumps(
+        {"runs": {"study.json": {"render": [{"block": "compute-study"}]}}}))
+    block = report.compute_study(results)
+    line = next(x for x in block.splitlines() if x.startswith("| 1 | tree, m |"))
+    cells = [c.strip() for c in line.strip("|").split("|")]
+    iq, env, task_view = tree["iqm"], tree["vs_ppo_env"], tree["vs_ppo_task"]
+    assert cells[5] == f"{iq[0]:.1f} [{iq[1]:.1f}, {iq[2]:.1f}]"
+    assert cells[6].startswith(f"{env['ppo_iqm'][0]:.1f} [") and cells[6].endswith("; 1.00 [1.00, 1.00]")
+    assert cells[7].endswith("; not separated")
+    assert "cartpole-swingup, deterministic evaluation (tree: K = 8, m = 4)" in block
 
 
 def test_compute_study_arms_cost_what_the_table_says():
