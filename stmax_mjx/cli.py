@@ -189,7 +189,7 @@ def _cmd_variance(args: argparse.Namespace) -> int:
     plan = variance.plan(run_dir=args.run_dir, task=args.task, checkpoint=args.checkpoint,
                          at_return=args.at_return, depths=args.depths, overrides=args.set or [],
                          preset=preset, batches=args.batches)
-    doc = variance.run_plan(plan, args.batches, warmup=args.warmup,
+    doc = variance.run_plan(plan, args.batches, warmup=args.warmup, normaliser=args.normaliser,
                             batches_per_call=args.batches_per_call, bootstrap=args.bootstrap,
                             progress=not args.no_progress,
                             command="stmax " + shlex.join(sys.argv[1:]))
@@ -357,6 +357,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="size preset with --task (auto: gpu if JAX sees one, else cpu)")
     p.add_argument("--warmup", type=int, default=0, metavar="W", help="roll each env a random "
                    "0..W steps with the proposal before a batch (default 0: batches from resets)")
+    p.add_argument("--normaliser", choices=["auto", "visited", "source"], default="auto",
+                   help="observation statistics: visited = of the states the proposal visits in "
+                        "W + T steps from reset; source = the parameters' own (a checkpoint's "
+                        "running statistics; at initial parameters, reset states only); auto "
+                        "(default): visited at initial parameters, source at a checkpoint")
     p.add_argument("--batches-per-call", type=int, default=1, metavar="K",
                    help="batches vmapped into one call (more fills a GPU; default 1)")
     p.add_argument("--bootstrap", type=int, default=1000, metavar="B", help="bootstrap replicates")

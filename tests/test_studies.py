@@ -84,7 +84,7 @@ def test_compute_study_compares_at_equal_env_and_task_steps(tmp_path):
     iq, env, task_view = tree["iqm"], tree["vs_ppo_env"], tree["vs_ppo_task"]
     assert cells[5] == f"{iq[0]:.1f} [{iq[1]:.1f}, {iq[2]:.1f}]"
     assert cells[6].startswith(f"{env['ppo_iqm'][0]:.1f} [") and cells[6].endswith("; 1.00 [1.00, 1.00]")
-    assert cells[7].endswith("; not separated")
+    assert cells[7].startswith(f"{task_view['ppo_iqm'][0]:.1f} [") and cells[7].endswith("; not separated")
     assert "cartpole-swingup, deterministic evaluation (tree: K = 8, m = 4)" in block
 
 

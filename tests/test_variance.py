@@ -274,5 +274,48 @@ def test_table_header_states_the_source_as_text():
            "source": src, "configs": []}
     header = format_table(doc).splitlines()[0]
     assert header == ("cartpole-swingup: 2 seed(s) x 8 batches of 4 envs x 3 steps; source: run "
-                      "runs/x, checkpoint 40")
+                      "runs/x, checkpoint 40; normaliser: the source's")
     assert "{" not in header
+    doc["normaliser"] = {"statistics": "visited states", "steps": 11, "envs": 4}
+    assert format_table(doc).splitlines()[0].endswith(
+        "; normaliser: statistics of the visited states (11 steps x 4 envs per seed)")
+
+
+class Counter(Bandit):
+    """Observation ``[t, 3]`` at step t of an episode that never ends (within 1000 steps)."""
+
+    episode_length = 1000
+
+    def reset(self, key):
+        return self._state(jnp.array([0.0, 3.0]), 0.0, 0, False, False)
+
+    def step(self, state, action):
+        t = state.step + 1
+        return self._state(jnp.array([t, 3.0], jnp.float32), 0.0, t, False, False)
+
+
+def test_visited_normaliser_is_the_statistics_of_the_visited_states():
+    """`Measurement.visited_stats` over S steps from reset of E envs: the running statistics of
+    the observations ``[t, 3]`` for t = 0..S, i.e. mean [S / 2, 3] and variance [((S + 1)^2 - 1)
+    / 12, 0] (a discrete uniform), per seed; `normaliser_of` says which statistics a measurement
+    uses: visited states at initial parameters, the checkpoint's at a run's."""
+    from stmax_mjx.variance.command import normaliser_of
+
+    steps, envs = 11, 4
+    cfg = config.from_dict({"env": {"num_envs": envs, "stagger": False},
+                            "ppo": {"num_steps": 3, "normalize_obs": True},
+                            "train": {"num_seeds": 2}})
+    task = Counter()
+    m = variance.Measurement(cfg, PPO(cfg, task, policies.GaussianPolicy(cfg, task)))
+    params = jax.vmap(lambda k: m.policy.init(k, k))(jax.random.split(jax.random.key(0), 2))
+    stats = jax.vmap(lambda _: RunningStats.create(task.obs_size))(jnp.arange(2))
+    got = m.visited_stats(params, stats, jax.random.split(jax.random.key(1), 2), steps)
+    np.testing.assert_allclose(got.count, envs * (steps + 1), rtol=1e-5)
+    np.testing.assert_allclose(got.mean, [[steps / 2, 3.0]] * 2, rtol=1e-4)
+    np.testing.assert_allclose(got.var, [[((steps + 1) ** 2 - 1) / 12, 0.0]] * 2, rtol=1e-3, atol=1e-3)
+    assert normaliser_of({"initial": True}, "auto", cfg, 8) == {
+        "statistics": "visited states", "steps": 8 + 3, "envs": envs}
+    assert normaliser_of({"run_dir": "r"}, "auto", cfg, 8)["statistics"].startswith("the checkpoint's")
+    assert normaliser_of({"initial": True}, "source", cfg, 0) == {"statistics": "initial (reset states)"}
+    with pytest.raises(variance.VarianceError, match="--normaliser"):
+        normaliser_of({"initial": True}, "reset", cfg, 0)

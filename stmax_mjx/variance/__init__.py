@@ -64,6 +64,7 @@ from stmax_mjx.variance.command import (
     hooks,
     initial_source,
     load_source,
+    normaliser_of,
     plan,
     resolve_run,
     run_plan,
@@ -72,6 +73,7 @@ from stmax_mjx.variance.command import (
 from stmax_mjx.variance.gradients import (
     DEFAULT_BOOTSTRAP,
     GROUPS,
+    NORMALISERS,
     VARIANCE_SEED_OFFSET,
     Measurement,
     Source,
@@ -80,6 +82,7 @@ from stmax_mjx.variance.gradients import (
     measure_config,
     params_for,
     pg_loss,
+    with_visited_stats,
 )
 from stmax_mjx.variance.statistics import (
     FIGURES,
@@ -93,10 +96,11 @@ from stmax_mjx.variance.statistics import (
 )
 
 __all__ = [
-    "DEFAULT_BOOTSTRAP", "FIGURES", "GROUPS", "MIN_BATCHES", "TRAINING_BATCHES", "VARIANCE_SEED_OFFSET",
+    "DEFAULT_BOOTSTRAP", "FIGURES", "GROUPS", "MIN_BATCHES", "NORMALISERS", "TRAINING_BATCHES",
+    "VARIANCE_SEED_OFFSET",
     "Measurement", "Plan", "Source", "VarianceError", "add_ratios", "at_return_checkpoints",
     "batch_keys", "bootstrap_indices", "check_compatible", "counts", "depth_config", "format_table",
     "gram", "groups_of", "hook", "hooks", "initial_source", "load_gram", "load_source",
-    "measure_config", "params_for", "pg_loss", "plan", "ratio", "resolve_run", "run_plan",
-    "stats_from_gram", "training_record",
+    "measure_config", "normaliser_of", "params_for", "pg_loss", "plan", "ratio", "resolve_run", "run_plan",
+    "stats_from_gram", "training_record", "with_visited_stats",
 ]

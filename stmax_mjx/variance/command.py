@@ -20,7 +20,15 @@ from stmax_mjx.config import Config
 from stmax_mjx.ppo import PPO, TrainState
 from stmax_mjx.runs import RunError, compile_key, load_run_config, read_metrics
 from stmax_mjx.train import IterationCall, seed_keys, template
-from stmax_mjx.variance.gradients import DEFAULT_BOOTSTRAP, Measurement, Source, measure_config, params_for
+from stmax_mjx.variance.gradients import (
+    DEFAULT_BOOTSTRAP,
+    NORMALISERS,
+    Measurement,
+    Source,
+    measure_config,
+    params_for,
+    with_visited_stats,
+)
 from stmax_mjx.variance.statistics import FIGURES, add_ratios
 
 MIN_BATCHES = 8
@@ -205,10 +213,32 @@ def plan(*, run_dir: str | None = None, task: str | None = None, checkpoint: int
     return Plan(base, configs, load, desc)
 
 
+def normaliser_of(src_describe: dict[str, Any], normaliser: str, cfg: Config, warmup: int
+                  ) -> dict[str, Any]:
+    """What the measurement normalises observations with (the JSON's ``normaliser``): ``auto`` is
+    ``visited`` at initial parameters (their statistics hold reset states only) and ``source`` at
+    a run's checkpoints (its training's running statistics)."""
+    if normaliser not in NORMALISERS:
+        raise VarianceError(f"--normaliser {normaliser!r}: choose one of {', '.join(NORMALISERS)}")
+    how = normaliser if normaliser != "auto" else (
+        "visited" if src_describe.get("initial") else "source")
+    if not cfg.ppo.normalize_obs:
+        return {"statistics": "none (ppo.normalize_obs is off)"}
+    if how == "source":
+        return {"statistics": "initial (reset states)" if src_describe.get("initial")
+                else "the checkpoint's (training's running statistics)"}
+    return {"statistics": "visited states", "steps": warmup + cfg.ppo.num_steps,
+            "envs": cfg.env.num_envs}
+
+
 def run_plan(p: Plan, batches: int, *, warmup: int = 0, batches_per_call: int = 1,
-             bootstrap: int = DEFAULT_BOOTSTRAP, progress: bool = True, command: str = ""
-             ) -> dict[str, Any]:
-    """Measure every configuration of ``p``; the JSON document of `stmax variance`."""
+             bootstrap: int = DEFAULT_BOOTSTRAP, progress: bool = True, command: str = "",
+             normaliser: str = "auto") -> dict[str, Any]:
+    """Measure every configuration of ``p``; the JSON document of `stmax variance`. ``normaliser``
+    (`normaliser_of`): ``visited`` replaces each seed's normaliser statistics by those of the
+    states its proposal visits in warm-up + T steps from reset (`with_visited_stats`), once,
+    before every configuration is measured with them."""
+    norm = normaliser_of(p.describe, normaliser, p.base, warmup)
     bar = None
     if progress:
         import sys
@@ -218,6 +248,8 @@ def run_plan(p: Plan, batches: int, *, warmup: int = 0, batches_per_call: int = 
         bar = tqdm(total=batches * len(p.configs), desc=f"variance {p.base.task}", unit="batch",
                    file=sys.stderr, dynamic_ncols=True)
     src = p.load()
+    if norm["statistics"] == "visited states":
+        src = with_visited_stats(p.configs[0][1], src, norm["steps"])
     results = []
     for name, cfg in p.configs:
         if bar is not None:
@@ -229,7 +261,7 @@ def run_plan(p: Plan, batches: int, *, warmup: int = 0, batches_per_call: int = 
         bar.close()
     add_ratios(results, p.base.ppo.gamma, bootstrap)
     return {"kind": "stmax-variance", "task": p.base.task, "source": _jsonable(src.describe),
-            "batches": batches, "bootstrap": bootstrap, "warmup": warmup,
+            "normaliser": norm, "batches": batches, "bootstrap": bootstrap, "warmup": warmup,
             "seeds": p.base.train.num_seeds, "gamma": p.base.ppo.gamma,
             "num_envs": p.base.env.num_envs, "num_steps": p.base.ppo.num_steps,
             "device": jax.devices()[0].device_kind, "date": time.strftime("%Y-%m-%d"),
@@ -274,13 +306,21 @@ def format_source(source: dict[str, Any]) -> str:
     return ", ".join(f"{names.get(k, k)} {value(v)}" for k, v in source.items())
 
 
+def format_normaliser(doc: dict[str, Any]) -> str:
+    """The measurement's ``normaliser`` as text (documents without one: the source's)."""
+    n = doc.get("normaliser") or {"statistics": "the source's"}
+    if n["statistics"] == "visited states":
+        return f"statistics of the visited states ({n['steps']} steps x {n['envs']} envs per seed)"
+    return n["statistics"]
+
+
 def format_table(doc: dict[str, Any]) -> str:
     """The stdout table of a measurement: one line per configuration and group."""
     head = (f"{'config':<10} {'group':<9} {'params':>6} {'variance [95%]':>28} {'|mean g|^2':>10} "
             f"{'normalised var [95%]':>28} {'cosine [95%]':>28} {'nvar/d0':>8} {'gamma^2d':>8}")
     lines = [f"{doc['task']}: {doc['seeds']} seed(s) x {doc['batches']} batches of "
              f"{doc['num_envs']} envs x {doc['num_steps']} steps; source: "
-             f"{format_source(doc['source'])}", head,
+             f"{format_source(doc['source'])}; normaliser: {format_normaliser(doc)}", head,
              "-" * len(head)]
     for r in doc["configs"]:
         for group, v in r["groups"].items():

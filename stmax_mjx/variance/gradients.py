@@ -17,6 +17,7 @@ from jax.flatten_util import ravel_pytree
 
 from stmax_mjx import config as config_mod
 from stmax_mjx.config import Config
+from stmax_mjx.normalize import RunningStats
 from stmax_mjx.ppo import PPO, TrainState, gae
 from stmax_mjx.variance.statistics import FIGURES, bootstrap_indices, gram, stats_from_gram
 
@@ -94,6 +95,29 @@ class Measurement:
 
         env, _ = jax.lax.scan(body, env, (jnp.arange(self.warmup), jax.random.split(k_steps, self.warmup)))
         return env
+
+    def visited_stats(self, params: Any, stats: Any, keys: jax.Array, steps: int) -> Any:
+        """Per seed (``keys``: one each), the normaliser statistics of the states that the proposal
+        (acting with ``stats``) visits in ``steps`` steps from reset, over every env, the reset
+        states included: the statistics of the states a batch is measured on (warm-up and the
+        batch's T steps), in place of those of reset states alone at initial parameters."""
+        pol = self.policy
+
+        def one(p, s, key):
+            k_env, k_steps = jax.random.split(key)
+            env = self.ppo.env.reset(k_env, stagger=self.cfg.env.stagger)
+            acc = RunningStats.create(env.env.obs.shape[-1]).update(env.env.obs)
+
+            def body(carry, k):
+                env, acc = carry
+                action, _, _ = pol.sample_proposal(p, pol.normalize(s, env.env.obs), k)
+                nxt, _ = self.ppo.env.step(env, action)
+                return (nxt, acc.update(nxt.env.obs)), None
+
+            (_, acc), _ = jax.lax.scan(body, (env, acc), jax.random.split(k_steps, steps))
+            return acc
+
+        return jax.jit(jax.vmap(one))(params, stats, keys)
 
     def _one(self, params, stats, key) -> dict[str, jax.Array]:
         """One batch: its gradient per group (flat vectors) and the batch's reward statistics."""
@@ -180,6 +204,19 @@ def batch_keys(cfg: Config, batches: int, salt: int = 0) -> jax.Array:
     return jax.vmap(lambda k: jax.vmap(lambda i: jax.random.fold_in(k, i))(jnp.arange(batches)))(base)
 
 
+NORMALISERS = ("auto", "visited", "source")  # `stmax variance --normaliser`
+_VISITED_SALT = 7_919  # the key stream of the normaliser's pass, apart from every batch's
+
+
+def with_visited_stats(cfg: Config, src: Source, steps: int) -> Source:
+    """``src`` with, per seed, the normaliser statistics of the states its proposal visits in
+    ``steps`` steps from reset under ``cfg`` (`Measurement.visited_stats`; its own keys, apart from
+    the batches')."""
+    keys = jax.vmap(lambda k: jax.random.fold_in(k, _VISITED_SALT))(batch_keys(cfg, 1)[:, 0])
+    stats = Measurement(cfg).visited_stats(params_for(cfg, src), src.obs_stats, keys, steps)
+    return dataclasses.replace(src, obs_stats=stats)
+
+
 def measure_config(cfg: Config, src: Source, batches: int, *, warmup: int = 0,
                    batches_per_call: int = 1, bootstrap: int = DEFAULT_BOOTSTRAP,
                    progress: Callable[[int], None] | None = None,
@@ -208,5 +245,6 @@ def measure_config(cfg: Config, src: Source, batches: int, *, warmup: int = 0,
     return out
 
 
-__all__ = ["DEFAULT_BOOTSTRAP", "FIGURES", "GROUPS", "VARIANCE_SEED_OFFSET", "Measurement", "Source",
-           "batch_keys", "groups_of", "measure_config", "params_for", "pg_loss"]
+__all__ = ["DEFAULT_BOOTSTRAP", "FIGURES", "GROUPS", "NORMALISERS", "VARIANCE_SEED_OFFSET",
+           "Measurement", "Source", "batch_keys", "groups_of", "measure_config", "params_for",
+           "pg_loss", "with_visited_stats"]
