@@ -24,7 +24,8 @@ from its checkpoint when the command runs again, a complete one is reused; ``--f
 and trains nothing.
 
 ``--report`` reads every arm in DIR and compares each with PPO at equal env steps (the ppo arm) and
-at equal task steps (ppo-wide's evaluation at the arm's task-step budget), per task: the
+at equal task steps (ppo-wide's evaluation at the arm's task-step budget; with ``--wall-clock``
+also at the arm's training seconds, where every arm trained alone on one device), per task: the
 interquartile mean over seeds of the final deterministic evaluation return with a 95% stratified
 bootstrap interval, and the probability of improvement P(arm > PPO) with its interval, both from
 `rliable`. A comparison whose intervals overlap is marked as not separated. A second table does
@@ -162,9 +163,12 @@ def improvement(x: np.ndarray, y: np.ndarray, reps: int) -> tuple[float, float, 
     return float(point["x,y"]), float(lo), float(hi)
 
 
-def report(out: pathlib.Path, episodes: int, reps: int, mode: str = "mean") -> dict[str, Any]:
+def report(out: pathlib.Path, episodes: int, reps: int, mode: str = "mean",
+           wall_clock: bool = False) -> dict[str, Any]:
     """Every task's comparison table (see the module docstring) of the ``mode`` evaluations (mean:
-    deterministic; sample: stochastic, the trained arms only)."""
+    deterministic; sample: stochastic, the trained arms only); ``wall_clock``: also against
+    ppo-wide's evaluation at the arm's training seconds (meaningful only where every arm trained
+    alone on the same device)."""
     tasks = [t for t in ARMS if any(run_dir(out, t, a).is_dir() for a in TRAINED)]
     doc: dict[str, Any] = {"mode": mode, "tasks": {}}
     for task in tasks:
@@ -176,7 +180,7 @@ def report(out: pathlib.Path, episodes: int, reps: int, mode: str = "mean") -> d
                 if mode != "mean":
                     continue
                 s = tree_at_eval_scores(out, task, episodes)
-                c = learning.curve(ppo_dir) if ppo_dir.is_dir() else {"env_steps": []}
+                c = learning.curve(ppo_dir) if ppo_dir.is_dir() else {"env_steps": [], "time": []}
                 env_steps = c["env_steps"][-1] if c["env_steps"] else None
                 task_steps = env_steps  # training's; planning costs at evaluation only
             else:
@@ -188,13 +192,16 @@ def report(out: pathlib.Path, episodes: int, reps: int, mode: str = "mean") -> d
                 task_steps = c["task_steps"][-1] if c["task_steps"] else None
             if s is None:
                 continue
-            row = {"arm": arm, "env_steps": env_steps, "task_steps": task_steps, "seeds": len(s),
-                   "per_seed": s.tolist()}
+            seconds = c["time"][-1] if c["time"] else None
+            row = {"arm": arm, "env_steps": env_steps, "task_steps": task_steps, "seconds": seconds,
+                   "seeds": len(s), "per_seed": s.tolist()}
             base_env = (per_seed_at(ppo_dir, mode=mode)
                         if arm not in ("ppo", "ppo-wide") and ppo_dir.is_dir() else None)
             base_task = (per_seed_at(wide_dir, "task_steps", task_steps, mode)
                          if arm not in ("ppo", "ppo-wide", "ppo+tree") and wide_dir.is_dir() else None)
-            for view, base in (("env", base_env), ("task", base_task)):
+            base_time = (per_seed_at(wide_dir, "time", seconds, mode)
+                         if wall_clock and seconds is not None and base_task is not None else None)
+            for view, base in (("env", base_env), ("task", base_task), ("time", base_time)):
                 if base is None or len(base) != len(s):
                     continue
                 iq = interval({"arm": s, "ppo": base}, reps)
@@ -223,15 +230,17 @@ def format_report(doc: dict[str, Any]) -> str:
     lines = []
     what = {"mean": "deterministic", "sample": "stochastic"}.get(doc.get("mode", "mean"), doc.get("mode"))
     for task, rows in doc["tasks"].items():
+        views = ("env", "task", "time") if any("vs_ppo_time" in r for r in rows) else ("env", "task")
         lines += [f"### {task} ({what} evaluation)", "",
                   "| arm | seeds | env steps | task steps | IQM [95% CI] | "
-                  "vs PPO, equal env steps: PPO IQM, P(arm > PPO) | vs PPO, equal task steps |",
-                  "|---|---|---|---|---|---|---|"]
+                  "vs PPO, equal env steps: PPO IQM, P(arm > PPO) | vs PPO, equal task steps |"
+                  + (" vs PPO, equal seconds |" if len(views) == 3 else ""),
+                  "|---|---|---|---|---|---|---|" + ("---|" if len(views) == 3 else "")]
         for r in rows:
             iq = r["iqm"]
             cells = [r["arm"], str(r["seeds"]), f"{r['env_steps']:.3g}", f"{r['task_steps']:.3g}",
                      f"{iq[0]:.1f} [{iq[1]:.1f}, {iq[2]:.1f}]"]
-            for view in ("env", "task"):
+            for view in views:
                 v = r.get(f"vs_ppo_{view}")
                 if v is None:
                     cells.append("-")
@@ -264,6 +273,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=16, help="episodes per seed of the ppo+tree arm")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap replicates")
     p.add_argument("--json", type=pathlib.Path, help="with --report: write the figures here")
+    p.add_argument("--wall-clock", action="store_true",
+                   help="with --report: also compare at equal training seconds (only where every "
+                        "arm trained alone on the same device, e.g. gpu_plan.py --parallel 1)")
     args = p.parse_args(argv)
     from stmax_mjx import runtime, variance
 
@@ -271,7 +283,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.report:
         if not args.out.is_dir():
             p.error(f"--out {args.out} does not exist")
-        docs = {m: report(args.out, args.episodes, args.reps, m) for m in ("mean", "sample")}
+        docs = {m: report(args.out, args.episodes, args.reps, m, args.wall_clock)
+                for m in ("mean", "sample")}
         print("\n".join(format_report(d) for d in docs.values()))
         if args.json:
             from _common import header

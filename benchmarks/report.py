@@ -742,11 +742,12 @@ def compute_study(results: pathlib.Path) -> str:
         for mode, what in (("mean", "deterministic"), ("sample", "stochastic")):
             for task, rows in data["modes"].get(mode, {}).get("tasks", {}).items():
                 a = data["arms"][task]
+                views = ("env", "task", "time") if any("vs_ppo_time" in r for r in rows) else ("env", "task")
                 body = []
                 for r in rows:
                     cells = [ref, STUDY_ARMS.get(r["arm"], r["arm"]), str(r["seeds"]),
                              steps(r["env_steps"]), steps(r["task_steps"]), _iqm(r["iqm"])]
-                    for view in ("env", "task"):
+                    for view in views:
                         v = r.get(f"vs_ppo_{view}")
                         cells.append("-" if v is None else _versus(v))
                     body.append(cells)
@@ -754,7 +755,9 @@ def compute_study(results: pathlib.Path) -> str:
                 tables.append([f"{task}, {what} evaluation (tree: {shape})", "",
                                *markdown_table(["cmd", "arm", "seeds", "env steps", "task steps",
                                                 "IQM [95% CI]", "PPO at equal env steps; P(arm > PPO)",
-                                                "PPO at equal task steps; P(arm > PPO)"], body)])
+                                                "PPO at equal task steps; P(arm > PPO)",
+                                                *(["PPO at equal seconds; P(arm > PPO)"]
+                                                  if len(views) == 3 else [])], body)])
     return block_text(srcs, *tables)
 
 

@@ -68,7 +68,12 @@ def test_compute_study_compares_at_equal_env_and_task_steps(tmp_path):
     assert m1["vs_ppo_task"]["p_improvement"][0] == 1.0
     text = compute_study.format_report(doc)
     assert "not separated" in text and "| tree-m | 10 |" in text
-    assert "vs_ppo_env" not in rows["ppo"]
+    assert "vs_ppo_env" not in rows["ppo"] and "vs_ppo_time" not in tree
+    # at equal seconds (every synthetic arm trained 4 s): ppo-wide's final evaluation
+    timed = {r["arm"]: r for r in compute_study.report(tmp_path, 1, 500, wall_clock=True)["tasks"][task]}
+    assert timed["tree-m"]["vs_ppo_time"]["ppo_iqm"][0] == tree["vs_ppo_task"]["ppo_iqm"][0]
+    assert "equal seconds" in compute_study.format_report(
+        {"mode": "mean", "tasks": {task: list(timed.values())}})
     # the docs' block renders the JSON that --report --json writes: each cell from the data
     results = tmp_path / "results"
     results.mkdir()
