@@ -267,10 +267,13 @@ class _Watchdog:
                 return
 
     def note_checkpoint(self, directory: str, iteration: int | None) -> None:
+        with self.lock:
+            if self.index != 0 and self.run is not None and self.run[1] is not None and (
+                    iteration is None or iteration < self.run[1]):
+                return  # the store told of a newer one already
+            self.run = (directory, iteration)
+        supervise.write_status(run=[directory, iteration])
         if self.index == 0:  # the others learn process 0's (`_beat`)
-            with self.lock:
-                self.run = (directory, iteration)
-            supervise.write_status(run=[directory, iteration])
             with contextlib.suppress(Exception):
                 self.client.key_value_set(f"{_KV}checkpoint", json.dumps([directory, iteration]),
                                           allow_overwrite=True)

@@ -420,9 +420,13 @@ def _train(cfg: config.Config, out: pathlib.Path | str, *, force: bool, progress
         warnings.warn("train.variance_every is measured by its hook: pass "
                       "hooks=stmax_mjx.variance.hooks(cfg) to train() (no variance rows are written)",
                       stacklevel=2)
+    announced = None  # (processes other than 0) the iteration of the last checkpoint gathered
     for it in range(start + k, end + 1, k):  # `it`: the last iteration of the call
         ts, metrics = trainer.run_iteration(ts)
         records = finish(it, metrics)
+        if announced is not None:  # this call's collectives ran with process 0: it saved before
+            distributed.note_checkpoint(out, announced)
+            announced = None
         do_eval = bool(cfg.eval.every) and (it % cfg.eval.every == 0 or it == n_iter)
         do_ckpt = it % cfg.train.checkpoint_every == 0 or it == end
         if not (do_eval or do_ckpt or hooks):
@@ -449,6 +453,8 @@ def _train(cfg: config.Config, out: pathlib.Path | str, *, force: bool, progress
                                                       "time": prior_time + time.perf_counter() - t0},
                                 keep=cfg.train.keep_checkpoints)
                 distributed.note_checkpoint(out, it)
+            else:
+                announced = it
         elif do_ckpt:
             checkpoint.save(ckpt_dir, it, ts, {**meta, "env_steps": env_steps,
                                                "time": prior_time + time.perf_counter() - t0},

@@ -10,8 +10,11 @@ fast math is off by default); results differ from the optimised build's in the l
 
 from __future__ import annotations
 
+import json
 import os
 import pathlib
+import subprocess
+import sys
 
 # Before JAX creates its CPU client (importing jax does not).
 _FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
@@ -44,3 +47,31 @@ def no_cache_writes():
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1e9)
     yield
     jax.config.update("jax_persistent_cache_min_compile_time_secs", before)
+
+
+# Test files whose child processes run the simulated-device trainings of tests/multidevice_runs.py:
+# one worker runs them all (`pytest_collection_modifyitems`), so that the child runs once.
+MULTIDEVICE = ("test_sharding.py", "test_distributed.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist's ``--dist loadgroup`` (pyproject.toml) every test file is one group, run
+    whole by one worker (as ``--dist loadfile`` would), except that the `MULTIDEVICE` files form one
+    group together: the worker that runs them shares the `multidevice` fixture between them."""
+    for item in items:
+        name = item.path.name
+        item.add_marker(pytest.mark.xdist_group("multidevice" if name in MULTIDEVICE else name))
+
+
+@pytest.fixture(scope="session")
+def multidevice(tmp_path_factory):
+    """(OUT_DIR, runs.json) of tests/multidevice_runs.py, run once per worker as a child process
+    with 4 simulated CPU devices and this run's persistent compilation cache."""
+    out = tmp_path_factory.mktemp("multidevice")
+    root = pathlib.Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root), "STMAX_TEST_JAX_CACHE": str(_CACHE)}
+    env.pop("XLA_FLAGS", None)  # the child sets its own (this process's include no device count)
+    p = subprocess.run([sys.executable, "-m", "tests.multidevice_runs", str(out)], cwd=root,
+                       env=env, capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return out, json.loads((out / "runs.json").read_text())

@@ -1,22 +1,24 @@
 """Training runs of several processes on localhost, for tests/test_distributed.py (each a child
 process: the device count and `jax.distributed` must be set before JAX creates its backend).
 
-    python -m tests.distributed_runs ref OUT_DIR             # 1 process, 4 simulated CPU devices
     python -m tests.distributed_runs mp OUT_DIR PORT PID     # process PID of 2, 2 devices each
     python -m tests.distributed_runs resume OUT_DIR NAME     # 1 process, 4 devices: resume NAME
     python -m tests.distributed_runs cli ARGS...             # `stmax ARGS...`, 2 devices
 
 Runs (cartpole-balance, tests/multidevice_runs.py's tiny config, 2 seeds x 8 envs on 4 devices:
-the envs split; 4 iterations, checkpoints every 2):
+the envs split; 4 iterations, checkpoints every 2), in OUT_DIR, the folder of
+tests/multidevice_runs.py's runs (its ``d0-n4``, 1 process x 4 devices, is the reference; its ``c``
+stopped after 2 iterations):
 
-* ``ref``: ``ref`` (evaluated every 2 iterations) and ``c`` (not evaluated, 2 iterations);
-* ``mp``: ``a`` as ``ref``; ``b`` as ``c``; then ``c`` resumed to the end (1 process -> 2);
+* ``mp``: ``a`` as ``d0-n4``; ``b`` not evaluated, 2 iterations; then ``c`` resumed to the end
+  (1 process -> 2);
 * ``resume``: ``b`` resumed to the end (2 processes -> 1).
 
 ``cli`` runs the command line as the ``stmax`` program does (`stmax_mjx.cli.entry`: a supervising
-parent, whose child re-runs this command); with ``STMAX_TEST_DIE_AFTER_GATHER=N`` (N > 0) in its
-environment the child ends itself (``os._exit(9)``, no cleanup) right after its N-th gather of the
-state for a checkpoint (`distributed.gather`): a process that dies mid-run (tests only).
+parent, which starts no JAX here, whose child re-runs this command); with
+``STMAX_TEST_DIE_AFTER_GATHER=N`` (N > 0) in its environment the child ends itself (``os._exit(9)``,
+no cleanup) right after its N-th gather of the state for a checkpoint (`distributed.gather`): a
+process that dies mid-run (tests only).
 
 Process 1 is given the run directories under ``OUT_DIR/p1-never/`` (it must write nothing: the test
 checks that folder never exists). Each process writes ``OUT_DIR/<mode>-<pid>.json``: the summaries.
@@ -38,6 +40,10 @@ SHORT = [*NO_EVAL, "train.devices=4"]
 
 def main(argv: list[str]) -> None:
     mode, out = argv[0], pathlib.Path(argv[1])
+    if mode == "cli" and not os.environ.get("STMAX_SUPERVISED"):  # the parent: no JAX
+        from stmax_mjx import cli
+
+        sys.exit(cli.entry(argv[1:]))
     flags = _FLAGS4 if mode not in ("mp", "cli") else _FLAGS4.replace("device_count=4",
                                                                        "device_count=2")
     start_jax(flags)
@@ -46,7 +52,7 @@ def main(argv: list[str]) -> None:
     from stmax_mjx import config, distributed
     if mode == "cli":
         die_after = int(os.environ.get("STMAX_TEST_DIE_AFTER_GATHER") or 0)
-        if die_after and os.environ.get("STMAX_SUPERVISED"):  # in the child of `stmax`'s parent
+        if die_after:
             gather, gathers = distributed.gather, []
 
             def gather_then_die(tree):
@@ -61,7 +67,7 @@ def main(argv: list[str]) -> None:
             distributed.gather = gather_then_die
         from stmax_mjx import cli
 
-        sys.exit(cli.entry(argv[1:]))  # supervised, as `stmax` is: the child re-runs this command
+        sys.exit(cli.entry(argv[1:]))  # the supervised child
     pid = 0
     if mode == "mp":
         port, pid = argv[2], int(argv[3])
@@ -75,10 +81,7 @@ def main(argv: list[str]) -> None:
         return config.load("cartpole-balance", overrides=overrides, preset="none")
 
     report = {}
-    if mode == "ref":
-        report["ref"] = train.train(load(REF), where / "ref", progress=False)
-        report["c"] = train.train(load(SHORT), where / "c", progress=False, stop_after=2)
-    elif mode == "mp":
+    if mode == "mp":
         report["a"] = train.train(load(REF), where / "a", progress=False)
         report["b"] = train.train(load(SHORT), where / "b", progress=False, stop_after=2)
         report["c"] = train.train(None, where / "c", progress=False, resume=True)

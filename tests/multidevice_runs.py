@@ -1,11 +1,14 @@
-"""Training runs on simulated CPU devices, for tests/test_sharding.py (run as a child process:
+"""Training runs on simulated CPU devices, for tests/test_sharding.py and tests/test_distributed.py
+(run once per test session as a child process, the ``multidevice`` fixture of tests/conftest.py:
 ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` must be set before JAX creates its CPU
 client, which the test process has done already).
 
     python -m tests.multidevice_runs OUT_DIR
 
 writes run directories under OUT_DIR (``<name>/``) and ``OUT_DIR/runs.json``: per run, its config
-overrides, the summary and, for a run that had to fail, the error.
+overrides, the summary and, for a run that had to fail, the error. ``d0-n4`` is the reference of
+the multi-process runs too, and ``c`` (2 iterations on 4 devices) the run they resume in 2
+processes (tests/distributed_runs.py).
 """
 
 from __future__ import annotations
@@ -27,7 +30,8 @@ TINY = ["env.num_envs=8", "env.reset_pool=16", "ppo.num_steps=8", "ppo.num_epoch
 DEPTH0 = [*TINY, "train.num_seeds=2", "eval.every=2", "eval.num_envs=2"]
 # depth 1 (4 root candidates), 1 seed: the envs are split; no evaluation
 DEPTH1 = [*TINY, "train.num_seeds=1", "eval.every=0", "tree.depth=1", "tree.branching=[4]"]
-# (name, overrides, devices, devices to resume on after 2 iterations or None)
+# (name, overrides, devices, devices to resume on after 2 iterations, None: not stopped, 0: stopped
+# after 2 iterations and not resumed here)
 # (only d0-n4 evaluates beside the reference: the 2-device runs' seeds evaluate apart, as on one
 # device, and each evaluation compiles for as long as the iteration)
 NO_EVAL = [*DEPTH0, "eval.every=0"]
@@ -39,6 +43,7 @@ RUNS = [
     ("d0-n1-resume-n4", NO_EVAL, 1, 4),
     ("d1-n1", DEPTH1, 1, None),
     ("d1-n2", DEPTH1, 2, None),
+    ("c", NO_EVAL, 4, 0),
 ]
 # (name, overrides, devices): must fail before anything is written or compiled
 BAD = [("d0-envs6-n4", [*DEPTH0, "env.num_envs=6", "train.num_seeds=1"], 4),
@@ -75,6 +80,8 @@ def main(out: pathlib.Path) -> None:
                           preset="none")
         if resume_on is None:
             summary = train.train(cfg, out / name, progress=False)
+        elif resume_on == 0:
+            summary = train.train(cfg, out / name, progress=False, stop_after=2)
         else:
             train.train(cfg, out / name, progress=False, stop_after=2)
             summary = train.train(cfg, out / name, progress=False, resume=True, devices=resume_on)

@@ -6,10 +6,12 @@ processes, CPU, gloo collectives, a free port, a timeout each).
   timeout with one line naming it and the newest checkpoint; every listed checkpoint reads. A
   process killed mid-save leaves no checkpoint half-written.
 * Training (`tests/distributed_runs.py`, the tiny config of tests/multidevice_runs.py): 2 processes
-  x 2 simulated devices train what 1 process x 4 devices trains (every record and the final
-  checkpoint to float tolerance, as tests/test_sharding.py compares), and a run resumes across
-  process counts (2 -> 1 and 1 -> 2). The children share the test run's persistent compilation
-  cache (tests/conftest.py): warm, the three phases take about 5 minutes on 2 busy cores.
+  x 2 simulated devices train what 1 process x 4 devices trains (the ``d0-n4`` run of the
+  ``multidevice`` fixture, tests/conftest.py; every record and the final checkpoint to float
+  tolerance, as tests/test_sharding.py compares), and a run resumes across process counts (2 -> 1
+  and 1 -> 2). The children share the test run's persistent compilation cache (tests/conftest.py);
+  the faults of dying processes come after the training tests, so that their 2-process training
+  loads what the training tests compiled.
 """
 
 from __future__ import annotations
@@ -88,6 +90,64 @@ def test_mismatched_configs(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+def _run_children(argvs, timeout_s):
+    """Start ``python -m tests.distributed_runs ARGV`` for every ARGV at once; wait for each (a
+    timeout each); on any failure kill the others and fail with their stderr."""
+    procs = [subprocess.Popen([sys.executable, "-m", "tests.distributed_runs", *argv], cwd=ROOT,
+                              env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for argv in argvs]
+    errs = []
+    try:
+        for p in procs:
+            try:
+                _, err = p.communicate(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                _, err = p.communicate()
+                err += f"\n(timed out after {timeout_s} s)"
+            errs.append(err)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    for argv, p, err in zip(argvs, procs, errs, strict=True):
+        assert p.returncode == 0, f"{' '.join(argv)}: exit code {p.returncode}\n{err[-4000:]}"
+
+
+@pytest.fixture(scope="module")
+def runs(multidevice):
+    """In the folder of tests/multidevice_runs.py's runs (its ``d0-n4``: 1 process x 4 devices; its
+    ``c``: 2 iterations of it): 2 processes x 2 devices (``a``, ``b`` for 2 iterations, ``c``
+    resumed: 1 process -> 2), then ``b`` resumed in 1 process (2 -> 1): tests/distributed_runs.py."""
+    out, _ = multidevice
+    port = str(_free_port())
+    _run_children([["mp", str(out), port, "0"], ["mp", str(out), port, "1"]], timeout_s=900)
+    _run_children([["resume", str(out), "b"]], timeout_s=600)
+    return out
+
+
+def test_two_processes_train_as_one(runs):
+    """2 processes x 2 devices (the envs split over 4 devices of 2 processes, evaluated on them)
+    train what 1 process x 4 devices trains: every record and the final checkpoint; process 1
+    writes nothing and returns process 0's summary."""
+    s0, s1 = (json.loads((runs / f"mp-{p}.json").read_text())["a"] for p in (0, 1))
+    assert s0["complete"] and (s0["processes"], s0["devices"], s0["sharded_axis"]) == (2, 4, "envs")
+    assert s1["processes"] == 2 and s1["iterations"] == s0["iterations"]
+    assert not (runs / "p1-never").exists()
+    assert_same_training(runs / "d0-n4", runs / "a")
+
+
+@pytest.mark.parametrize("name", ["b", "c"])
+def test_resume_across_process_counts(runs, name):
+    """2 iterations in 2 processes resumed in 1 (``b``), and in 1 resumed in 2 (``c``): the
+    uninterrupted run of 1 process x 4 devices."""
+    assert [r["iteration"] for r in train.read_metrics(runs / name) if r["kind"] == "train"] == [1, 2, 3, 4]
+    s = json.loads((runs / ("resume-0.json" if name == "b" else "mp-0.json")).read_text())[name]
+    assert s["complete"] and s["processes"] == (1 if name == "b" else 2)
+    assert_same_training(runs / "d0-n4", runs / name)
+
+
 @pytest.mark.parametrize("dies", [1, 0])
 def test_process_dies_mid_run(tmp_path, dies):
     """One process of 2 ends itself (``os._exit(9)``) right after a gather of the state for a
@@ -136,8 +196,9 @@ def test_process_dies_mid_run(tmp_path, dies):
     else:
         want = supervise.coordinator_gone_line({"index": 1, "count": 2, "run": [str(run), 1]})
     assert lines[-1] == want, err[-3000:]
+    before = "\n".join(lines[:-1])  # JAX's own lines, where they leaked through
     for jax_line in ("Traceback", "Terminating process", "Check failure", "coordination service"):
-        assert jax_line not in err, err[-3000:]
+        assert jax_line not in before, err[-3000:]
     found = checkpoint.list_checkpoints(run / "checkpoints")
     assert [int(p.name[5:13]) for p in found] == [1], found
     for path in found:
@@ -164,62 +225,3 @@ def test_killed_mid_save(tmp_path):
     assert [f.name for f in found] == ["ckpt_00000001.msgpack"]
     state, meta = checkpoint.load(found[0], {"w": np.zeros(3)}, expect={"task": "t"})
     assert meta["iteration"] == 1 and np.array_equal(np.asarray(state["w"]), np.arange(3.0))
-
-
-def _run_children(argvs, timeout_s):
-    """Start ``python -m tests.distributed_runs ARGV`` for every ARGV at once; wait for each (a
-    timeout each); on any failure kill the others and fail with their stderr."""
-    procs = [subprocess.Popen([sys.executable, "-m", "tests.distributed_runs", *argv], cwd=ROOT,
-                              env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for argv in argvs]
-    errs = []
-    try:
-        for p in procs:
-            try:
-                _, err = p.communicate(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                _, err = p.communicate()
-                err += f"\n(timed out after {timeout_s} s)"
-            errs.append(err)
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.communicate()
-    for argv, p, err in zip(argvs, procs, errs, strict=True):
-        assert p.returncode == 0, f"{' '.join(argv)}: exit code {p.returncode}\n{err[-4000:]}"
-
-
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    """1 process x 4 devices (``ref``, ``c`` for 2 iterations), then 2 processes x 2 devices
-    (``a``, ``b`` for 2 iterations, ``c`` resumed: 1 process -> 2), then ``b`` resumed in 1
-    process (2 -> 1): tests/distributed_runs.py."""
-    out = tmp_path_factory.mktemp("distributed")
-    _run_children([["ref", str(out)]], timeout_s=900)
-    port = str(_free_port())
-    _run_children([["mp", str(out), port, "0"], ["mp", str(out), port, "1"]], timeout_s=900)
-    _run_children([["resume", str(out), "b"]], timeout_s=600)
-    return out
-
-
-def test_two_processes_train_as_one(runs):
-    """2 processes x 2 devices (the envs split over 4 devices of 2 processes, evaluated on them)
-    train what 1 process x 4 devices trains: every record and the final checkpoint; process 1
-    writes nothing and returns process 0's summary."""
-    s0, s1 = (json.loads((runs / f"mp-{p}.json").read_text())["a"] for p in (0, 1))
-    assert s0["complete"] and (s0["processes"], s0["devices"], s0["sharded_axis"]) == (2, 4, "envs")
-    assert s1["processes"] == 2 and s1["iterations"] == s0["iterations"]
-    assert not (runs / "p1-never").exists()
-    assert_same_training(runs / "ref", runs / "a")
-
-
-@pytest.mark.parametrize("name", ["b", "c"])
-def test_resume_across_process_counts(runs, name):
-    """2 iterations in 2 processes resumed in 1 (``b``), and in 1 resumed in 2 (``c``): the
-    uninterrupted run of 1 process x 4 devices."""
-    assert [r["iteration"] for r in train.read_metrics(runs / name) if r["kind"] == "train"] == [1, 2, 3, 4]
-    s = json.loads((runs / ("resume-0.json" if name == "b" else "mp-0.json")).read_text())[name]
-    assert s["complete"] and s["processes"] == (1 if name == "b" else 2)
-    assert_same_training(runs / "ref", runs / name)

@@ -1,7 +1,8 @@
 """Training over several devices (`stmax_mjx.sharding`) against the same training on one device.
 
-The runs happen in a child process with 4 simulated CPU devices (`tests/multidevice_runs.py`: the
-XLA flag must be set before JAX creates its CPU client); this process reads their run directories.
+The runs happen in a child process with 4 simulated CPU devices (`tests/multidevice_runs.py`, the
+``multidevice`` fixture of tests/conftest.py, shared with tests/test_distributed.py: the XLA flag
+must be set before JAX creates its CPU client); this process reads their run directories.
 The reference of every comparison is the one-device run, which compiles without any sharding. N
 devices sum in another order, so results agree to float tolerance, not bit for bit: the training
 metrics and the final checkpoints tightly; the evaluation returns (1000-step episodes, which
@@ -10,12 +11,6 @@ amplify last-bit differences of the parameters) within a few percent.
 
 from __future__ import annotations
 
-import json
-import os
-import pathlib
-import subprocess
-import sys
-
 import jax
 import numpy as np
 import pytest
@@ -23,20 +18,14 @@ import pytest
 from stmax_mjx import checkpoint, cli, config, sharding, train
 from tests.multidevice_runs import DEPTH0
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 TIMING = {"time", "sps"}
 INTEGER = {"iteration", "env_steps", "train_episodes", "nonfinite_resets", "episodes"}
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    out = tmp_path_factory.mktemp("multidevice")
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    env.pop("XLA_FLAGS", None)  # the child sets its own (this process's include no device count)
-    p = subprocess.run([sys.executable, "-m", "tests.multidevice_runs", str(out)], cwd=ROOT, env=env,
-                       capture_output=True, text=True)
-    assert p.returncode == 0, p.stderr[-3000:]
-    return out, json.loads((out / "runs.json").read_text())
+def runs(multidevice):
+    """tests/multidevice_runs.py's runs (the child process of tests/conftest.py's fixture)."""
+    return multidevice
 
 
 def _leaves(run_dir):
