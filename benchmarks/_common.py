@@ -19,7 +19,14 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from tasks.base import Task, mjx
+from stmax_mjx import runtime
+
+# Every benchmark imports this module before the library: MuJoCo reads MUJOCO_GL when it is first
+# imported, so the entry points' headless default is set here (the rest of `runtime.setup` runs in
+# each script's main).
+runtime.default_headless_gl()
+
+from tasks.base import Task, mjx  # noqa: E402
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 GPU_BATCH_SIZES = (1024, 4096, 16384, 65536)
