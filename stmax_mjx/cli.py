@@ -42,6 +42,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from stmax_mjx import config, distributed, runs, sharding, train, variance
 
     if _several(args):  # before anything creates JAX's backend
+        import tasks
+
+        if args.task and args.task not in tasks.names():  # said at once, not after the join
+            raise config.ConfigError(f"task: unknown task {args.task!r}; known tasks: "
+                                     f"{', '.join(tasks.names())}")
         distributed.initialize(args.coordinator, args.num_processes, args.process_id,
                                auto=args.distributed == "auto", timeout=args.distributed_timeout)
     main = distributed.is_main()

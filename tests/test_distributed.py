@@ -75,6 +75,20 @@ def test_unreachable_coordinator(tmp_path):
     assert time.perf_counter() - t0 < 60
 
 
+def test_unknown_task_is_said_before_joining(tmp_path):
+    """An unknown task with multi-process flags: the one-line error at once (exit code 2), not
+    after --distributed-timeout (60 s) spent waiting for a coordinator."""
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "stmax_mjx.cli", "train", "no-such-task", "--out",
+                        str(tmp_path / "run"), "--coordinator", f"localhost:{_free_port()}",
+                        "--num-processes", "2", "--process-id", "1", "--distributed-timeout", "60"],
+                       cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr[-2000:]
+    assert _errors(p.stderr) == [line for line in p.stderr.splitlines() if line.strip()]
+    assert "unknown task 'no-such-task'" in p.stderr and time.perf_counter() - t0 < 50
+    assert not (tmp_path / "run").exists()
+
+
 def test_mismatched_configs(tmp_path):
     """Two processes whose configs differ (ppo.gamma): both stop with one line naming the config
     and the process that differs, before anything is written or compiled."""
