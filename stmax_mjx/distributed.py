@@ -163,14 +163,9 @@ def stopped_line(stopped: list[int], index: int, count: int, timeout: float,
            f"processes {', '.join(map(str, stopped))}")
     if 0 in stopped and index != 0:
         who += " (the coordinator)"
-    line = (f"stmax train: error: {who} of {count} stopped answering (no heartbeat for "
-            f"{timeout:g} s); ending this process ({index} of {count})")
-    if run is not None:
-        directory, it = run
-        line += (f"; the newest checkpoint in {directory} is iteration {it} (continue with stmax "
-                 f"train --resume {directory})" if it is not None else
-                 f"; {directory} has no checkpoint yet")
-    return line
+    return (f"stmax train: error: {who} of {count} stopped answering (no heartbeat for "
+            f"{timeout:g} s); ending this process ({index} of {count})"
+            + supervise.checkpoint_clause(run))
 
 
 class _Watchdog:

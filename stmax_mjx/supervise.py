@@ -35,6 +35,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from typing import Any
 
 EXIT_CODE = 2  # every fault of a multi-process run (`stmax_mjx.distributed.EXIT_CODE`)
@@ -67,19 +68,25 @@ def write_status(**fields: Any) -> None:
         os.replace(tmp, p)
 
 
+def checkpoint_clause(run: Sequence[Any] | None) -> str:
+    """The end of a fault's line: ``run`` (the run directory, its newest checkpoint's iteration or
+    None) as where to resume from; nothing where the run is unknown."""
+    if not run:
+        return ""
+    directory, it = run
+    if it is None:
+        return f"; {directory} has no checkpoint yet"
+    return (f"; the newest checkpoint in {directory} is iteration {it} (continue with stmax train "
+            f"--resume {directory})")
+
+
 def coordinator_gone_line(status: dict[str, Any]) -> str:
     """The one line of a process whose coordinator (process 0) died: JAX ended it."""
     index, count = status.get("index"), status.get("count")
     this = f" ({index} of {count})" if index is not None else ""
-    line = (f"stmax train: error: process 0 (the coordinator) of {count or 'the run'} stopped: "
-            f"JAX's coordination service, which it serves, is gone, and JAX ended this process{this}")
-    run = status.get("run")
-    if run:
-        directory, it = run
-        line += (f"; the newest checkpoint in {directory} is iteration {it} (continue with stmax "
-                 f"train --resume {directory})" if it is not None else
-                 f"; {directory} has no checkpoint yet")
-    return line
+    return (f"stmax train: error: process 0 (the coordinator) of {count or 'the run'} stopped: "
+            f"JAX's coordination service, which it serves, is gone, and JAX ended this process{this}"
+            + checkpoint_clause(status.get("run")))
 
 
 class _StderrFilter:
