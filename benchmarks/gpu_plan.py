@@ -6,10 +6,12 @@
 
 A plan is a named list of jobs (`PLANS`), each one `benchmarks/learning.py` command with its own
 output folder ``RUNS/<job>``. Up to ``--parallel`` jobs run at once (they share the device: small
-runs leave it mostly idle one at a time); at ``--deadline`` seconds the jobs still running are
-interrupted. Every job folder then gets ``learning.py --report`` (its table and ``learning.json``,
-cut runs included), and ``--pack`` writes ``RUNS`` into one ``.tar.gz`` (a device returns few
-files). Running the plan again with the unpacked folder in place goes on where it stopped:
+runs leave it mostly idle one at a time); at ``--deadline`` seconds (or on SIGINT/SIGTERM) the jobs
+still running get SIGINT, and those not ended ``--grace`` seconds later are killed. Every job folder
+then gets ``learning.py --report`` (its table and ``learning.json``, cut runs included), and
+``--pack`` writes ``RUNS`` into one ``.tar.gz`` (a device returns few files), without the
+checkpoints unless ``--pack-checkpoints``. Running the plan again on the same folder (on a device:
+the next call on the same machine, whose working tree keeps ``RUNS``) goes on where it stopped:
 `learning.py` reuses complete runs and resumes cut ones from their last checkpoint. ``--steps``
 and ``--seeds`` replace every job's (a quick check of a plan; its runs are not the plan's).
 ``RUNS/plan.json`` keeps, over the calls on one folder, each job's status and its learning.py
@@ -24,6 +26,7 @@ wall-clock: compare such runs at equal env steps and task steps, not in seconds.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import pathlib
@@ -32,6 +35,7 @@ import subprocess
 import sys
 import tarfile
 import time
+from typing import Any
 
 HERE = pathlib.Path(__file__).resolve().parent
 CART = ["cartpole-swingup", "--preset", "cpu", "--seeds", "5", "--steps", "150000"]
@@ -160,6 +164,38 @@ def override(largs: list[str], steps: int | None, seeds: int | None) -> list[str
     return out
 
 
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def stop(running: dict[str, tuple[subprocess.Popen, Any]], grace: float) -> None:
+    """SIGINT to every running job at once (a run saves its checkpoint where it can), then, after
+    ``grace`` seconds for all of them together, SIGKILL to the job's process group for those still
+    running: a job inside a compile cannot take the signal until the compile ends."""
+    for proc, _ in running.values():
+        proc.send_signal(signal.SIGINT)
+    end = time.monotonic() + grace
+    for proc, _ in running.values():
+        try:
+            proc.wait(max(0.0, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def pack(runs: pathlib.Path, path: pathlib.Path, checkpoints: bool = False) -> None:
+    """``runs`` into the ``.tar.gz`` at ``path`` (a device returns few, small files): without the
+    runs' ``checkpoints/`` folders unless ``checkpoints`` (they can be hundreds of MB per run and
+    stay in ``runs`` for the next call on the same machine)."""
+    def keep(info: tarfile.TarInfo) -> tarfile.TarInfo | None:
+        parts = pathlib.PurePosixPath(info.name).parts
+        return info if checkpoints or "checkpoints" not in parts else None
+
+    with tarfile.open(path, "w:gz") as tar:
+        tar.add(runs, arcname=runs.name, filter=keep)
+
+
 def write_record(runs: pathlib.Path, plan: str, status: dict[str, str], jobs: dict[str, list[str]],
                  seconds: float) -> None:
     """``RUNS/plan.json``: each job's status and learning.py arguments, merged with what earlier
@@ -180,7 +216,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("plan", choices=sorted(PLANS))
     p.add_argument("--runs", required=True, help="folder of the job folders (kept, resumable)")
     p.add_argument("--pack", help="write the runs folder to this .tar.gz at the end")
+    p.add_argument("--pack-checkpoints", action="store_true",
+                   help="pack the runs' checkpoints too (by default they stay in RUNS)")
     p.add_argument("--deadline", type=float, default=540.0, help="seconds before running jobs stop")
+    p.add_argument("--grace", type=float, default=20.0,
+                   help="seconds the jobs get, all together, to stop on SIGINT before they are killed")
     p.add_argument("--parallel", type=int, default=4, help="jobs at once")
     p.add_argument("--only", default="", help="comma-separated job names (default: all)")
     p.add_argument("--steps", type=int, help="override every job's env steps per seed (a quick check)")
@@ -201,37 +241,43 @@ def main(argv: list[str] | None = None) -> int:
     env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}  # jobs share the device memory
     t0 = time.monotonic()
     pending, running, status = list(jobs), {}, {}
-    while pending or running:
-        while pending and len(running) < args.parallel:
-            name, largs = pending.pop(0)
-            log = open(runs / f"{name}.log", "a")  # noqa: SIM115 (closed when the job ends)
-            cmd = command(largs, runs, name)
-            log.write(f"$ {' '.join(cmd)}\n")
-            log.flush()
-            running[name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log)
-            print(f"[plan] started {name}", flush=True)
-        time.sleep(2)
-        for name, (proc, log) in list(running.items()):
-            if proc.poll() is not None:
-                status[name] = "complete" if proc.returncode == 0 else f"exit {proc.returncode}"
-                log.close()
-                del running[name]
-                print(f"[plan] {name}: {status[name]} at {time.monotonic() - t0:.0f} s", flush=True)
-        if time.monotonic() - t0 > args.deadline:
-            for name, (proc, log) in running.items():
-                proc.send_signal(signal.SIGINT)
-                try:
-                    proc.wait(30)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
-                log.close()
-                status[name] = "cut at the deadline"
-                print(f"[plan] {name}: {status[name]}", flush=True)
-            running.clear()
-            for name, _ in pending:
-                status[name] = "not started"
-            pending.clear()
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        while pending or running:
+            while pending and len(running) < args.parallel:
+                name, largs = pending.pop(0)
+                log = open(runs / f"{name}.log", "a")  # noqa: SIM115 (closed when the job ends)
+                cmd = command(largs, runs, name)
+                log.write(f"$ {' '.join(cmd)}\n")
+                log.flush()
+                running[name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                                  start_new_session=True), log)  # its own process group
+                print(f"[plan] started {name}", flush=True)
+            time.sleep(2)
+            for name, (proc, log) in list(running.items()):
+                if proc.poll() is not None:
+                    status[name] = "complete" if proc.returncode == 0 else f"exit {proc.returncode}"
+                    log.close()
+                    del running[name]
+                    print(f"[plan] {name}: {status[name]} at {time.monotonic() - t0:.0f} s", flush=True)
+            if time.monotonic() - t0 > args.deadline:
+                stop(running, args.grace)
+                for name, (_, log) in running.items():
+                    log.close()
+                    status[name] = "cut at the deadline"
+                    print(f"[plan] {name}: {status[name]}", flush=True)
+                running.clear()
+                for name, _ in pending:
+                    status[name] = "not started"
+                pending.clear()
+    except KeyboardInterrupt:
+        stop(running, args.grace)
+        for name, (_, log) in running.items():
+            log.close()
+            status[name] = "interrupted"
+        for name, _ in pending:
+            status[name] = "not started"
+        print("[plan] interrupted: the running jobs stopped", flush=True)
     for name, _ in jobs:
         folder = runs / name  # (a study job's arm is in RUNS/study: compute_study.py --report)
         if folder.is_dir() and any((d / "config.yaml").is_file() for d in folder.iterdir()):
@@ -240,8 +286,7 @@ def main(argv: list[str] | None = None) -> int:
                                stdout=log, stderr=subprocess.STDOUT, env=env)
     write_record(runs, args.plan, status, dict(jobs), time.monotonic() - t0)
     if args.pack:
-        with tarfile.open(args.pack, "w:gz") as tar:
-            tar.add(runs, arcname=runs.name)
+        pack(runs, pathlib.Path(args.pack), args.pack_checkpoints)
     for name, _ in jobs:
         print(f"{name}: {status.get(name, '?')}")
     return 0

@@ -76,6 +76,50 @@ def test_plan_record_keeps_earlier_calls(tmp_path):
     assert json.loads((tmp_path / "plan.json").read_text())["jobs"] == {"c": []}
 
 
+def test_stop_kills_jobs_that_ignore_the_interrupt_after_the_grace(tmp_path):
+    """At the deadline every job gets SIGINT at once; one that does not end (a compile cannot take
+    the signal) is killed, child processes included, once the shared grace has passed."""
+    import subprocess
+    import time
+
+    stubborn = ("import signal, subprocess, sys, time; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+                "subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)']); time.sleep(60)")
+    polite = "import time; time.sleep(60)"
+    procs = {n: (subprocess.Popen([sys.executable, "-c", code], start_new_session=True), None)
+             for n, code in (("stubborn", stubborn), ("a", polite), ("b", polite))}
+    time.sleep(1.0)  # the stubborn job has set its handler and started its child
+    t0 = time.monotonic()
+    gpu_plan.stop(procs, grace=2.0)
+    took = time.monotonic() - t0
+    assert 2.0 <= took < 5.0, took  # one grace for all, not one per job
+    assert procs["a"][0].returncode != 0 and procs["stubborn"][0].returncode == -9
+    pgid = procs["stubborn"][0].pid
+    for _ in range(20):  # the killed child is reaped by init (a zombie until then)
+        ps = subprocess.run(["ps", "-o", "stat=", "-g", str(pgid)], capture_output=True, text=True)
+        alive = [st for st in ps.stdout.split() if not st.startswith("Z")]
+        if not alive:
+            break
+        time.sleep(0.1)
+    assert alive == [], f"the killed job's child still runs: {alive}"
+
+
+def test_pack_leaves_the_checkpoints_unless_asked(tmp_path):
+    import tarfile
+
+    runs = tmp_path / "plan"
+    (runs / "study" / "t-ppo" / "checkpoints").mkdir(parents=True)
+    (runs / "study" / "t-ppo" / "checkpoints" / "ckpt_00000002.msgpack").write_bytes(b"x" * 100)
+    (runs / "study" / "t-ppo" / "metrics.jsonl").write_text("{}\n")
+    (runs / "plan.json").write_text("{}")
+    for checkpoints, expected in ((False, set()), (True, {"plan/study/t-ppo/checkpoints",
+                                                          "plan/study/t-ppo/checkpoints/ckpt_00000002.msgpack"})):
+        gpu_plan.pack(runs, tmp_path / "p.tar.gz", checkpoints)
+        with tarfile.open(tmp_path / "p.tar.gz") as tar:
+            names = set(tar.getnames())
+        assert {"plan/plan.json", "plan/study/t-ppo/metrics.jsonl"} <= names
+        assert {n for n in names if "checkpoints" in n} == expected
+
+
 def _curve(steps, means, stds):
     return {"env_steps": steps, "time": [1.0] * len(steps), "mean": means, "std": stds,
             "per_seed": [[m] for m in means]}
