@@ -720,8 +720,10 @@ def _study(results: pathlib.Path, block: str) -> tuple[Sources, list[tuple[Sourc
     for e in some(results, block):
         data = read_json(results / e.rel)
         try:
-            src = Source(data["command"], data["device"], data["jax"], data["date"],
-                         data.get("host", ""), e.get("note", ""))
+            # the card is the one the arms trained on (the report may run elsewhere)
+            trained = sorted({c for cards in data.get("trained_on", {}).values() for c in cards})
+            card, host = (", ".join(trained), "") if trained else (data["device"], data.get("host", ""))
+            src = Source(data["command"], card, data["jax"], data["date"], host, e.get("note", ""))
             data["modes"]["mean"]["tasks"]
         except KeyError as err:
             raise ReportError(f"{results / e.rel}: no {err}") from None
@@ -912,6 +914,7 @@ BLOCKS: dict[str, Callable[[pathlib.Path], str]] = {
     "train-speed-cpu": train_speed_cpu,
     "scaling-cpu": scaling_cpu,
     "lookahead": lookahead,
+    "compute-study": compute_study,
     "learning-gpu-depth0": learning_gpu_depth0,
     "learning-gpu-depth": learning_gpu_depth,
     "learning-cpu-depth": learning_cpu_depth,

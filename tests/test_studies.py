@@ -91,6 +91,11 @@ def test_compute_study_compares_at_equal_env_and_task_steps(tmp_path):
     assert cells[6].startswith(f"{env['ppo_iqm'][0]:.1f} [") and cells[6].endswith("; 1.00 [1.00, 1.00]")
     assert cells[7].startswith(f"{task_view['ppo_iqm'][0]:.1f} [") and cells[7].endswith("; not separated")
     assert "cartpole-swingup, deterministic evaluation (tree: K = 8, m = 4)" in block
+    assert "`python benchmarks/compute_study.py --report`: CPU, a CPU, JAX 0.0" in block
+    # arms trained on a GPU and reported on a CPU: the card is the training one
+    data = json.loads((results / "study.json").read_text())
+    (results / "study.json").write_text(json.dumps({**data, "trained_on": {task: ["NVIDIA H100"]}}))
+    assert "`python benchmarks/compute_study.py --report`: NVIDIA H100, JAX 0.0" in report.compute_study(results)
 
 
 def test_compute_study_arms_cost_what_the_table_says():
