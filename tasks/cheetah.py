@@ -39,7 +39,7 @@ class Run(Task):
     # solver_iterations(4, 4) has the same 10-step divergence and is 1.7x faster again, but its
     # reset distribution sits at the parity test's std-ratio bound (0.749 vs 0.751 uncapped).
     model_edits: ClassVar[tuple[ModelEdit, ...]] = (floor_contacts_only(), solver_iterations(8, 8))
-    divergence_tolerance = 6e-6  # measured 2.5e-6
+    divergence_tolerance = 4e-5  # measured 1.7e-5 (the suite's build), 8.3e-6 (the library's)
 
     def setup(self) -> None:
         m = self.mj_model

@@ -126,7 +126,7 @@ class Spin(_Finger):
     model_edits: ClassVar[tuple[ModelEdit, ...]] = (
         _spin_settings(), _contacts(), solver_iterations(10, 10)
     )
-    divergence_tolerance = 3e-5  # measured 1.2e-5
+    divergence_tolerance = 6e-5  # measured 7.5e-6 (the suite's build), 2.5e-5 (the library's)
 
     def initialize_episode(self, key: jax.Array) -> tuple[mjx.Data, dict[str, jax.Array]]:
         return self.data_from(self._random_joint_angles(key)), {}

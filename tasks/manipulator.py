@@ -178,4 +178,4 @@ class _Bring(Task):
 class BringBall(_Bring):
     task = "bring_ball"
     model_edits: ClassVar[tuple[ModelEdit, ...]] = (_contacts(), solver_iterations(10, 10))
-    divergence_tolerance = 2e-4  # measured 8.6e-5
+    divergence_tolerance = 3e-4  # measured 8.6e-5 (the suite's build), 1.4e-4 (the library's)

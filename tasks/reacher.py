@@ -79,10 +79,10 @@ class _Reacher(Task):
 class Easy(_Reacher):
     task = "easy"
     target_size = 0.05  # dm-control's _BIG_TARGET
-    divergence_tolerance = 3e-7  # measured 1.2e-07
+    divergence_tolerance = 9e-7  # measured 3.2e-7 (both builds)
 
 
 class Hard(_Reacher):
     task = "hard"
     target_size = 0.015  # dm-control's _SMALL_TARGET
-    divergence_tolerance = 3e-7  # measured 1.2e-07
+    divergence_tolerance = 9e-7  # measured 3.2e-7 (both builds)

@@ -105,7 +105,7 @@ class _Swimmer(Task):
 class Swimmer6(_Swimmer):
     task = "swimmer6"
     model_args = (6,)  # dm-control's n_joints: the number of bodies
-    divergence_tolerance = 1e-5  # measured 3.1e-6
+    divergence_tolerance = 2e-5  # measured 3.1e-6 (the suite's build), 8.2e-6 (the library's)
 
 
 class Swimmer15(_Swimmer):

@@ -6,6 +6,8 @@ milliseconds). ``--xla_backend_optimization_level=0`` (LLVM at -O0) and the olde
 (``--xla_cpu_use_fusion_emitters=false``) compile a cartpole rollout in 6.5 s instead of 11.8 s on
 this machine, and run it about 1.3x slower. Arithmetic stays IEEE float32 either way (XLA:CPU's
 fast math is off by default); results differ from the optimised build's in the last bits only.
+``STMAX_TEST_OPTIMISED=1`` compiles as the library does (e.g. to measure a task's
+``divergence_tolerance`` under both builds, docs/extending.md).
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ import sys
 
 # Before JAX creates its CPU client (importing jax does not).
 _FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
-os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
+if os.environ.get("STMAX_TEST_OPTIMISED") != "1":
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -54,13 +57,28 @@ def no_cache_writes():
 MULTIDEVICE = ("test_sharding.py", "test_distributed.py")
 
 
+# The groups that take longest on a 2-core machine, longest first (from ``--durations=0`` of a
+# cold-cache run): scheduled first, they do not end the run on one worker while the other idles.
+LONGEST_FIRST = ("multidevice", "test_task_initial_states.py", "test_eval_record.py",
+                 "test_task_parity.py", "test_train.py", "test_held_edges.py", "test_gym.py",
+                 "test_softtreemax.py", "test_tree.py", "test_estimators.py", "test_export.py")
+
+
+def _group(item) -> str:
+    name = item.path.name
+    return "multidevice" if name in MULTIDEVICE else name
+
+
 def pytest_collection_modifyitems(config, items):
     """Under pytest-xdist's ``--dist loadgroup`` (pyproject.toml) every test file is one group, run
     whole by one worker (as ``--dist loadfile`` would), except that the `MULTIDEVICE` files form one
-    group together: the worker that runs them shares the `multidevice` fixture between them."""
+    group together: the worker that runs them shares the `multidevice` fixture between them. The
+    groups go to the workers in the order of `LONGEST_FIRST`, then in collection order
+    (``--no-loadscope-reorder``: xdist would order them by their number of tests)."""
+    rank = {g: i for i, g in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(_group(item), len(rank)))  # stable: files keep their order
     for item in items:
-        name = item.path.name
-        item.add_marker(pytest.mark.xdist_group("multidevice" if name in MULTIDEVICE else name))
+        item.add_marker(pytest.mark.xdist_group(_group(item)))
 
 
 @pytest.fixture(scope="session")

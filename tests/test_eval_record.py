@@ -519,7 +519,8 @@ def test_corrupt_newest_checkpoint_falls_back_with_a_warning(run, tmp_path, caps
     shutil.copytree(run, copy)
     *_, good, bad = sorted((copy / "checkpoints").glob("ckpt_*.msgpack"))
     bad.write_bytes(b"\x93garbage" * 10)
-    assert cli.main(["eval", str(copy), "--episodes", "2", "--json"]) == 0
+    n = str(EVAL_EPISODES["mjx"])  # the compiled rollout of the tests above
+    assert cli.main(["eval", str(copy), "--episodes", n, "--json"]) == 0
     out, err = capsys.readouterr()
     r = json.loads(out)  # stdout holds only the JSON
     assert r["checkpoint"] == str(good) and r["iteration"] == int(good.stem.split("_")[1])

@@ -95,7 +95,8 @@ def test_compute_study_compares_at_equal_env_and_task_steps(tmp_path):
     # arms trained on a GPU and reported on a CPU: the card is the training one
     data = json.loads((results / "study.json").read_text())
     (results / "study.json").write_text(json.dumps({**data, "trained_on": {task: ["NVIDIA H100"]}}))
-    assert "`python benchmarks/compute_study.py --report`: NVIDIA H100, JAX 0.0" in report.compute_study(results)
+    block = report.compute_study(results)
+    assert "`python benchmarks/compute_study.py --report`: NVIDIA H100, JAX 0.0" in block
 
 
 def test_compute_study_arms_cost_what_the_table_says():

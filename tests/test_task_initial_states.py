@@ -17,6 +17,13 @@ N_RESETS = 512
 N_RESETS_BY_DOMAIN = {"swimmer": 4096}
 
 
+def _reset_obs(task):
+    """The reset observations alone, compiled: JAX drops the rest of the state (a smaller program),
+    and the tasks of one domain whose resets agree (humanoid's three, walker's, hopper's, ...) lower
+    to one program, compiled once through the persistent cache."""
+    return jax.jit(lambda keys: jax.vmap(task.reset)(keys).obs)
+
+
 @pytest.mark.parametrize("name", tasks.names())
 def test_initial_state_distribution(name):
     task = tasks.load(name)
@@ -24,7 +31,7 @@ def test_initial_state_distribution(name):
     env = task.dm_control_env(seed=2)
     dm = np.stack([flatten_observation(env.reset().observation)["observations"] for _ in range(n_resets)])
     keys = jax.random.split(jax.random.key(3), n_resets)
-    ours = np.asarray(jax.jit(jax.vmap(task.reset))(keys).obs, np.float64)
+    ours = np.asarray(_reset_obs(task)(keys), np.float64)
     assert ours.shape == dm.shape
     se = np.sqrt((dm.var(0) + ours.var(0)) / n_resets)
     np.testing.assert_array_less(np.abs(ours.mean(0) - dm.mean(0)), 5 * se + 1e-4,

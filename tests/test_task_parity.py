@@ -2,8 +2,9 @@
 
 1. Reward and observation: dm-control's own environment runs under random actions; at many visited
    states (after ``physics.forward()``) its ``get_reward``/``get_observation`` are compared with the
-   MJX task's on ``state_from_dm_control``. Tolerance: 1e-4 relative (``rtol``) with a 1e-5 absolute
-   floor for entries near zero (float32 MJX against float64 dm-control).
+   MJX task's ``reward``/``observation`` of the state mirroring it (``state_from_arrays`` of
+   ``dm_control_arrays``, as ``state_from_dm_control``). Tolerance: 1e-4 relative (``rtol``) with
+   a 1e-5 absolute floor for entries near zero (float32 MJX against float64 dm-control).
 2. Divergence: from the same visited states both step ``DIVERGENCE_STEPS`` agent steps with the same
    actions; the divergence of the MJX observation from the one dm-control's ``env.step`` returns
    stays within the task's measured ``divergence_tolerance``.
@@ -21,7 +22,7 @@ import pytest
 from dm_control.rl.control import flatten_observation
 
 import tasks
-from tasks.base import DIVERGENCE_STEPS
+from tasks.base import DIVERGENCE_STEPS, State
 
 RTOL, ATOL = 1e-4, 1e-5
 N_STEPS = 120        # random-action steps of each dm-control episode
@@ -36,20 +37,38 @@ def _dm_obs(env) -> tuple[np.ndarray, float]:
 
 
 @functools.cache
-def _check_fn(name: str):
-    """``f(dm-control physics arrays, actions) -> (state, observations after each action)``: the
-    state mirroring the physics and a rollout from it, in one compiled function per task."""
+def _physics_fn(name: str):
+    """``f(dm-control physics arrays, actions) -> (data, data after each action)``: the forwarded
+    MJX physics mirroring dm-control's and a rollout of ``Task.step`` from it, physics only (JAX
+    drops the observations and rewards that no output needs). The tasks of one domain that share a
+    model (walker's three, humanoid's, cartpole's, ...) lower to one program, compiled once through
+    the persistent compilation cache; what differs per task is in `_score_fn`."""
     task = tasks.load(name)
 
-    def check(arrays, actions):
-        state = task.state_from_arrays(*arrays)
+    def physics(arrays, step, actions):
+        state = task.state_from_arrays(*arrays, task.default_aux(), step)
 
         def body(s, a):
             s = task.step(s, a)
-            return s, s.obs
-        return state, jax.lax.scan(body, state, actions)[1]
+            return s, s.data
+        return state.data, jax.lax.scan(body, state, actions)[1]
 
-    return jax.jit(check)
+    return jax.jit(physics)
+
+
+@functools.cache
+def _score_fn(name: str):
+    """``f(data, aux) -> (observation, reward)`` of the task's state at ``data`` (``Task.observation``
+    and ``Task.reward``), for one state or, with ``batched``, a leading axis of them."""
+    task = tasks.load(name)
+
+    def score(data, aux):
+        zero = jnp.zeros(())
+        state = State(data=data, obs=zero, reward=zero, terminated=zero, truncated=zero, step=zero,
+                      aux=aux, nonfinite=zero)
+        return task.observation(state), task.reward(state)
+
+    return jax.jit(score), jax.jit(jax.vmap(score, in_axes=(0, None)))
 
 
 @pytest.mark.parametrize("name", tasks.names())
@@ -61,6 +80,7 @@ def test_reward_observation_and_divergence(name):
     lo, hi = task.action_low, task.action_high
     # DIVERGENCE_STEPS extra rows: every check rolls out that many actions (one compiled shape)
     actions = rng.uniform(lo, hi, size=(N_STEPS + 2 * DIVERGENCE_STEPS, task.action_size))
+    score, score_batch = _score_fn(name)
     worst_rel = 0.0
     divergence = {}
     pending = {}
@@ -68,16 +88,17 @@ def test_reward_observation_and_divergence(name):
         if t % CHECK_EVERY == 0 or t in DIVERGE_AT:
             obs, rew = _dm_obs(env)
             acts = jnp.asarray(actions[t:t + DIVERGENCE_STEPS], jnp.float32)
-            state, rollout = _check_fn(name)(task.dm_control_arrays(env.physics, step=t), acts)
-            np.testing.assert_allclose(np.asarray(state.obs), obs, rtol=RTOL, atol=ATOL,
+            *arrays, aux, step = task.dm_control_arrays(env.physics, step=t)
+            data, rollout = _physics_fn(name)(tuple(arrays), step, acts)
+            ours, our_rew = (np.asarray(x) for x in score(data, aux))
+            np.testing.assert_allclose(ours, obs, rtol=RTOL, atol=ATOL,
                                        err_msg=f"{name}: observation at step {t}")
-            np.testing.assert_allclose(float(state.reward), rew, rtol=RTOL, atol=ATOL,
+            np.testing.assert_allclose(float(our_rew), rew, rtol=RTOL, atol=ATOL,
                                        err_msg=f"{name}: reward at step {t}")
-            np.testing.assert_allclose(np.asarray(task.observation(state)), obs, rtol=RTOL, atol=ATOL)
-            rel = np.abs(np.asarray(state.obs) - obs) / (1 + np.abs(obs))
+            rel = np.abs(ours - obs) / (1 + np.abs(obs))
             worst_rel = max(worst_rel, float(np.max(rel)))
             if t in DIVERGE_AT:
-                pending[t] = rollout
+                pending[t] = score_batch(rollout, aux)[0]
         if t - DIVERGENCE_STEPS + 1 in pending:
             start = t - DIVERGENCE_STEPS + 1
             # dm-control's own step observation: acceleration-stage sensors (touch) come from the
