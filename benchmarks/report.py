@@ -672,32 +672,6 @@ def readme_runs(results: pathlib.Path) -> str:
                                             "best return (at)"], rows))
 
 
-def headline(results: pathlib.Path) -> str:
-    """Return at equal decisions by depth: ``row`` (a number: the rows' order), ``column`` (the
-    depth, 0-3; several runs may fill one). Each row at the last evaluation that every tree run
-    reached (depth 0 at its last evaluation before that)."""
-    spec: dict[int, dict[int, list[str]]] = {}
-    for e in some(results, "headline"):
-        spec.setdefault(int(e["row"]), {}).setdefault(int(e["column"]), []).append(e.rel)
-    rows = []
-    for _, by_depth in sorted(spec.items()):
-        runs = [[Run(results, rel) for rel in by_depth[d]] for d in sorted(by_depth)]
-        task = runs[0][0].task
-        budget = min(max(e.env_steps for r in col for e in r.evals) for col in runs[1:])
-        cells = []
-        for col in runs:
-            hits = sorted((e for r in col for e in r.evals if e.env_steps <= budget),
-                          key=lambda e: e.env_steps)
-            cells.append(cell(hits[-1], col[0].seeds, time=False, at=hits[-1].env_steps != budget)
-                         if hits else "-")
-        every = [r for col in runs for r in col]
-        rows.append([task, ", ".join(sorted({r.source.card_text(short=True) for r in every})),
-                     ", ".join(sorted({r.source.date[:10] for r in every})), steps(budget),
-                     *cells, *([""] * (4 - len(cells)))])
-    return "\n".join(markdown_table(["task", "card", "date", "decisions per seed", "depth 0 (PPO)", "depth 1",
-                                     "depth 2", "depth 3"], rows)) + "\n"
-
-
 # the equal-compute study's arms (benchmarks/compute_study.py) as the tables name them
 STUDY_ARMS = {"ppo": "PPO", "ppo-wide": "PPO, more envs (the tree's task steps)",
               "tree-m1": "tree, m = 1", "tree-m": "tree, m", "tree-random": "tree, beta 0.001",
@@ -761,6 +735,41 @@ def compute_study(results: pathlib.Path) -> str:
                                                 *(["PPO at equal seconds; P(arm > PPO)"]
                                                   if len(views) == 3 else [])], body)])
     return block_text(srcs, *tables)
+
+
+def headline(results: pathlib.Path) -> str:
+    """The README's results: per task of the equal-compute study (`compute_study`), the final
+    deterministic return's IQM [95% CI] over seeds of PPO, the tree trained with held edges, PPO
+    given the tree's task steps (more envs) and PPO planning with the tree at evaluation, each at
+    the study's budget; a tree cell says how it compares with PPO at equal env steps and at equal
+    task steps ("not separated" where the intervals overlap)."""
+    _, found = _study(results, "compute-study")
+    rows = []
+    for src, data in found:
+        for task, arms in data["modes"]["mean"]["tasks"].items():
+            by = {r["arm"]: r for r in arms}
+            if not {"ppo", "tree-m", "ppo-wide"} <= set(by):
+                continue
+            tree, a = by["tree-m"], data["arms"][task]
+
+            def versus(v: dict, arm: dict) -> str:
+                if not v["separated"]:
+                    return "not separated from"
+                return "above" if arm["iqm"][0] > v["ppo_iqm"][0] else "below"
+
+            env, task_view = tree["vs_ppo_env"], tree["vs_ppo_task"]
+            tree_cell = (f"{_iqm(tree['iqm'])}: {versus(env, tree)} PPO at equal env steps; "
+                         f"{versus(task_view, tree)} PPO at equal task steps")
+            plan = by.get("ppo+tree")
+            plan_cell = "-" if plan is None else _iqm(plan["iqm"]) + (
+                "" if plan["vs_ppo_env"]["separated"] else ": not separated from PPO")
+            rows.append([task, src.card_text(short=True), src.date[:10], str(tree["seeds"]),
+                         f"{steps(tree['env_steps'])} / {steps(tree['task_steps'])}",
+                         f"K = {'x'.join(map(str, a['branching']))}, m = {a['edge_steps']}",
+                         _iqm(by["ppo"]["iqm"]), tree_cell, _iqm(by["ppo-wide"]["iqm"]), plan_cell])
+    return "\n".join(markdown_table(
+        ["task", "card", "date", "seeds", "env / task steps per seed (tree)", "tree", "PPO",
+         "tree, trained", "PPO with the tree's task steps", "PPO + tree at evaluation"], rows)) + "\n"
 
 
 def estimators_gpu(results: pathlib.Path) -> str:

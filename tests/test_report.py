@@ -113,8 +113,15 @@ def test_a_changed_number_in_the_data_fails_the_check(tmp_path, capsys):
     assert report.main(args) == 1
     err = capsys.readouterr().err
     assert "learning.md: learning-cpu-depth differs" in err
-    assert "README.md: headline differs" in err
-    assert "env-gpu" not in err
+    assert "headline" not in err and "env-gpu" not in err
+    # the equal-compute study's report feeds its block and the README's headline
+    study = results / "gpu/compute-h100-2026-12-21/report.json"
+    data = json.loads(study.read_text())
+    data["modes"]["mean"]["tasks"]["pendulum-swingup"][0]["iqm"][0] += 1.0
+    study.write_text(json.dumps(data))
+    assert report.main(args) == 1
+    err = capsys.readouterr().err
+    assert "learning.md: compute-study differs" in err and "README.md: headline differs" in err
 
 
 def test_a_changed_table_fails_the_check_and_is_rewritten(tmp_path, capsys):
