@@ -696,7 +696,8 @@ def _study(results: pathlib.Path, block: str) -> tuple[Sources, list[tuple[Sourc
         try:
             # the card is the one the arms trained on (the report may run elsewhere)
             trained = sorted({c for cards in data.get("trained_on", {}).values() for c in cards})
-            card, host = (", ".join(trained), "") if trained else (data["device"], data.get("host", ""))
+            card, host = ((", ".join(trained), "") if trained and trained != ["cpu"]
+                          else (data["device"], data.get("host", "")))  # CPU arms: the report's host
             src = Source(data["command"], card, data["jax"], data["date"], host, e.get("note", ""))
             data["modes"]["mean"]["tasks"]
         except KeyError as err:
@@ -739,37 +740,43 @@ def compute_study(results: pathlib.Path) -> str:
 
 def headline(results: pathlib.Path) -> str:
     """The README's results: per task of the equal-compute study (`compute_study`), the final
-    deterministic return's IQM [95% CI] over seeds of PPO, the tree trained with held edges, PPO
-    given the tree's task steps (more envs) and PPO planning with the tree at evaluation, each at
-    the study's budget; a tree cell says how it compares with PPO at equal env steps and at equal
-    task steps ("not separated" where the intervals overlap)."""
+    deterministic return's IQM [95% CI] over seeds of PPO, the tree trained with one control step
+    per edge and with held edges, PPO given the held-edge tree's task steps (more envs) and PPO
+    planning with the tree at evaluation, each at the study's budget. A tree cell compares with PPO
+    at equal env steps and at equal task steps: above, below, or "=" where the intervals overlap
+    (not separated)."""
     _, found = _study(results, "compute-study")
+
+    def versus(arm: dict, view: str) -> str:
+        v = arm.get(f"vs_ppo_{view}")
+        if v is None:
+            return "-"
+        if not v["separated"]:
+            return "="
+        return "above" if arm["iqm"][0] > v["ppo_iqm"][0] else "below"
+
+    def tree_cell(arm: dict | None) -> str:
+        if arm is None:
+            return "-"
+        return (f"{_iqm(arm['iqm'])} ({steps(arm['task_steps'])}); env: {versus(arm, 'env')}, "
+                f"task: {versus(arm, 'task')}")
+
     rows = []
     for src, data in found:
         for task, arms in data["modes"]["mean"]["tasks"].items():
             by = {r["arm"]: r for r in arms}
             if not {"ppo", "tree-m", "ppo-wide"} <= set(by):
                 continue
-            tree, a = by["tree-m"], data["arms"][task]
-
-            def versus(v: dict, arm: dict) -> str:
-                if not v["separated"]:
-                    return "not separated from"
-                return "above" if arm["iqm"][0] > v["ppo_iqm"][0] else "below"
-
-            env, task_view = tree["vs_ppo_env"], tree["vs_ppo_task"]
-            tree_cell = (f"{_iqm(tree['iqm'])}: {versus(env, tree)} PPO at equal env steps; "
-                         f"{versus(task_view, tree)} PPO at equal task steps")
-            plan = by.get("ppo+tree")
-            plan_cell = "-" if plan is None else _iqm(plan["iqm"]) + (
-                "" if plan["vs_ppo_env"]["separated"] else ": not separated from PPO")
-            rows.append([task, src.card_text(short=True), src.date[:10], str(tree["seeds"]),
-                         f"{steps(tree['env_steps'])} / {steps(tree['task_steps'])}",
+            a, plan = data["arms"][task], by.get("ppo+tree")
+            rows.append([task, src.card_text(short=True), src.date[:10], str(by["tree-m"]["seeds"]),
+                         steps(by["ppo"]["env_steps"]),
                          f"K = {'x'.join(map(str, a['branching']))}, m = {a['edge_steps']}",
-                         _iqm(by["ppo"]["iqm"]), tree_cell, _iqm(by["ppo-wide"]["iqm"]), plan_cell])
+                         _iqm(by["ppo"]["iqm"]), tree_cell(by.get("tree-m1")), tree_cell(by["tree-m"]),
+                         f"{_iqm(by['ppo-wide']['iqm'])} ({steps(by['ppo-wide']['task_steps'])})",
+                         "-" if plan is None else f"{_iqm(plan['iqm'])}; env: {versus(plan, 'env')}"])
     return "\n".join(markdown_table(
-        ["task", "card", "date", "seeds", "env / task steps per seed (tree)", "tree", "PPO",
-         "tree, trained", "PPO with the tree's task steps", "PPO + tree at evaluation"], rows)) + "\n"
+        ["task", "card", "date", "seeds", "env steps per seed", "tree", "PPO", "tree, m = 1, trained",
+         "tree, m, trained", "PPO, more envs", "PPO + tree at evaluation"], rows)) + "\n"
 
 
 def estimators_gpu(results: pathlib.Path) -> str:
