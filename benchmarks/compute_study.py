@@ -8,8 +8,9 @@ Arms of a task (every arm ``--seeds`` vmapped seeds, the CPU preset unless ``--p
 names each task's tree shape and edge steps):
 
     ppo          depth 0 (PPO), 64 envs, the task's budget B env steps                 (equal env steps)
-    ppo-wide     depth 0 with 64 x S envs and B x S env steps, S the largest tree arm's task steps per
-                 env step: the same iterations and updates as the tree arms, and their task steps
+    ppo-wide     depth 0 with 64 x S envs and B x S env steps, S tree-m's task steps per env step:
+                 the same iterations and updates as the tree arms, and tree-m's task steps
+    ppo-wide1    the same with S1, tree-m1's task steps per env step: tree-m1's task steps
     tree-m1      the task's tree shape with one control step per edge, B env steps
     tree-m       the same shape with the task's edge steps m, B env steps
     tree-random  tree-m with beta fixed at 0.001 (a near-uniform choice among the candidates; its
@@ -24,7 +25,9 @@ from its checkpoint when the command runs again, a complete one is reused; ``--f
 and trains nothing.
 
 ``--report`` reads every arm in DIR and compares each with PPO at equal env steps (the ppo arm) and
-at equal task steps (ppo-wide's evaluation at the arm's task-step budget; with ``--wall-clock``
+at equal task steps (ppo-wide's evaluation at the arm's task-step budget: its final one for tree-m
+and tree-random; tree-m1 against ppo-wide1's final one, or where DIR has no ppo-wide1, against
+ppo-wide's after the same task steps, i.e. after fewer iterations; with ``--wall-clock``
 also at the arm's training seconds, where every arm trained alone on one device), per task: the
 interquartile mean over seeds of the final deterministic evaluation return with a 95% stratified
 bootstrap interval, and the probability of improvement P(arm > PPO) with its interval, both from
@@ -57,7 +60,8 @@ ARMS: dict[str, dict[str, Any]] = {
     "cheetah-run": {"budget": 122_880, "branching": [16], "edge_steps": 2},
     "walker-walk": {"budget": 40_960, "branching": [16], "edge_steps": 2},
 }
-TRAINED = ("ppo", "ppo-wide", "tree-m1", "tree-m", "tree-random")
+TRAINED = ("ppo", "ppo-wide", "ppo-wide1", "tree-m1", "tree-m", "tree-random")
+WIDE = ("ppo-wide", "ppo-wide1")  # PPO given a tree arm's task steps
 ARM_NAMES = (*TRAINED, "ppo+tree")
 EVAL_EVERY = 10  # iterations between evaluations (a multiple of the CPU preset's iterations_per_call)
 
@@ -78,9 +82,10 @@ def arm_config(task: str, arm: str, seeds: int, preset: str, extra: list[str],
               f"train.checkpoint_every={EVAL_EVERY}"]
     if arm == "ppo":
         over = [f"train.total_env_steps={a['budget']}"]
-    elif arm == "ppo-wide":
+    elif arm in WIDE:
         base = config.load(task, overrides=extra, preset=preset)
-        s = runs.task_steps_per_env_step(arm_config(task, "tree-m", seeds, preset, extra, budget))
+        tree = "tree-m" if arm == "ppo-wide" else "tree-m1"
+        s = runs.task_steps_per_env_step(arm_config(task, tree, seeds, preset, extra, budget))
         over = [f"env.num_envs={base.env.num_envs * s}", f"train.total_env_steps={a['budget'] * s}"]
     elif arm == "tree-m1":
         over = [*shape_overrides(task, 1), f"train.total_env_steps={a['budget']}"]
@@ -196,10 +201,12 @@ def report(out: pathlib.Path, episodes: int, reps: int, mode: str = "mean",
             row = {"arm": arm, "env_steps": env_steps, "task_steps": task_steps, "seconds": seconds,
                    "seeds": len(s), "per_seed": s.tolist()}
             base_env = (per_seed_at(ppo_dir, mode=mode)
-                        if arm not in ("ppo", "ppo-wide") and ppo_dir.is_dir() else None)
-            base_task = (per_seed_at(wide_dir, "task_steps", task_steps, mode)
-                         if arm not in ("ppo", "ppo-wide", "ppo+tree") and wide_dir.is_dir() else None)
-            base_time = (per_seed_at(wide_dir, "time", seconds, mode)
+                        if arm not in ("ppo", *WIDE) and ppo_dir.is_dir() else None)
+            wide1 = run_dir(out, task, "ppo-wide1")
+            against = wide1 if arm == "tree-m1" and (wide1 / "summary.json").is_file() else wide_dir
+            base_task = (per_seed_at(against, "task_steps", task_steps, mode)
+                         if arm not in ("ppo", *WIDE, "ppo+tree") and against.is_dir() else None)
+            base_time = (per_seed_at(against, "time", seconds, mode)
                          if wall_clock and seconds is not None and base_task is not None else None)
             for view, base in (("env", base_env), ("task", base_task), ("time", base_time)):
                 if base is None or len(base) != len(s):
@@ -208,7 +215,9 @@ def report(out: pathlib.Path, episodes: int, reps: int, mode: str = "mean",
                 p = improvement(s, base, reps)
                 separated = iq["arm"][1] > iq["ppo"][2] or iq["arm"][2] < iq["ppo"][1]
                 row[f"vs_ppo_{view}"] = {"ppo_iqm": iq["ppo"], "p_improvement": p,
-                                         "separated": bool(separated)}
+                                         "separated": bool(separated),
+                                         **({"ppo_arm": against.name.removeprefix(f"{task}-")}
+                                            if view != "env" else {})}
             row["iqm"] = interval({"arm": s}, reps)["arm"]
             rows.append(row)
         doc["tasks"][task] = rows

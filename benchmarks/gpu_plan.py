@@ -89,7 +89,7 @@ STUDY_TASKS = ("cartpole-swingup", "pendulum-swingup", "cheetah-run", "walker-wa
 # `compute_study.py` arms, one job each (ppo with its tree-at-evaluation arm), in priority order:
 # every task's ppo and tree-m first, then the arms that compare them.
 STUDY_ARMS = (("ppo", "ppo,ppo+tree"), ("tree-m", "tree-m"), ("ppo-wide", "ppo-wide"),
-              ("tree-m1", "tree-m1"), ("tree-random", "tree-random"))
+              ("tree-m1", "tree-m1"), ("tree-random", "tree-random"), ("ppo-wide1", "ppo-wide1"))
 
 
 def _study_jobs(preset: str) -> list[tuple[str, list[str]]]:

@@ -674,6 +674,7 @@ def readme_runs(results: pathlib.Path) -> str:
 
 # the equal-compute study's arms (benchmarks/compute_study.py) as the tables name them
 STUDY_ARMS = {"ppo": "PPO", "ppo-wide": "PPO, more envs (the tree's task steps)",
+              "ppo-wide1": "PPO, more envs (tree m = 1's task steps)",
               "tree-m1": "tree, m = 1", "tree-m": "tree, m", "tree-random": "tree, beta 0.001",
               "ppo+tree": "PPO + tree at evaluation"}
 

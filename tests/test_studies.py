@@ -66,6 +66,7 @@ def test_compute_study_compares_at_equal_env_and_task_steps(tmp_path):
     wide_first = (400 + noise[::-1]) / 4
     np.testing.assert_allclose(m1["vs_ppo_task"]["ppo_iqm"][0], stats.trim_mean(wide_first, 0.25))
     assert m1["vs_ppo_task"]["p_improvement"][0] == 1.0
+    assert m1["vs_ppo_task"]["ppo_arm"] == tree["vs_ppo_task"]["ppo_arm"] == "ppo-wide"
     text = compute_study.format_report(doc)
     assert "not separated" in text and "| tree-m | 10 |" in text
     assert "vs_ppo_env" not in rows["ppo"] and "vs_ppo_time" not in tree
@@ -74,6 +75,14 @@ def test_compute_study_compares_at_equal_env_and_task_steps(tmp_path):
     assert timed["tree-m"]["vs_ppo_time"]["ppo_iqm"][0] == tree["vs_ppo_task"]["ppo_iqm"][0]
     assert "equal seconds" in compute_study.format_report(
         {"mode": "mean", "tasks": {task: list(timed.values())}})
+    # with a complete ppo-wide1 (tree-m1's task steps as envs), tree-m1 is compared with its end
+    _fake_arm(tmp_path, task, "ppo-wide1", 300 + noise[::-1])
+    (compute_study.run_dir(tmp_path, task, "ppo-wide1") / "summary.json").write_text("{}")
+    rows = {r["arm"]: r for r in compute_study.report(tmp_path, 1, 500)["tasks"][task]}
+    m1 = rows["tree-m1"]["vs_ppo_task"]
+    assert m1["ppo_arm"] == "ppo-wide1" and not m1["separated"]
+    np.testing.assert_allclose(m1["ppo_iqm"][0], stats.trim_mean(300 + noise[::-1], 0.25))
+    assert rows["tree-m"]["vs_ppo_task"]["ppo_arm"] == "ppo-wide" and "vs_ppo_env" not in rows["ppo-wide1"]
     # the docs' block renders the JSON that --report --json writes: each cell from the data
     results = tmp_path / "results"
     results.mkdir()
@@ -103,12 +112,13 @@ def test_compute_study_arms_cost_what_the_table_says():
     """ppo-wide has S times ppo's envs and env steps, S = tree-m's task steps per env step; the tree
     arms train ppo's env steps."""
     task = "cheetah-run"
-    ppo, wide, tree = (compute_study.arm_config(task, a, 10, "cpu", [])
-                       for a in ("ppo", "ppo-wide", "tree-m"))
-    s = runs.task_steps_per_env_step(tree)
+    ppo, wide, wide1, tree, m1 = (compute_study.arm_config(task, a, 10, "cpu", [])
+                                  for a in ("ppo", "ppo-wide", "ppo-wide1", "tree-m", "tree-m1"))
+    s, s1 = runs.task_steps_per_env_step(tree), runs.task_steps_per_env_step(m1)
     a = compute_study.ARMS[task]
-    assert s == a["branching"][0] * a["edge_steps"]
-    assert wide.env.num_envs == s * ppo.env.num_envs
+    assert s == a["branching"][0] * a["edge_steps"] and s1 == a["branching"][0]
+    assert wide.env.num_envs == s * ppo.env.num_envs and wide1.env.num_envs == s1 * ppo.env.num_envs
     assert wide.train.total_env_steps == s * ppo.train.total_env_steps
+    assert wide1.train.total_env_steps == s1 * ppo.train.total_env_steps
     assert tree.train.total_env_steps == ppo.train.total_env_steps == a["budget"]
     assert tree.tree.edge_steps == a["edge_steps"] and runs.task_steps_per_env_step(ppo) == 1
