@@ -74,6 +74,7 @@ class Trainer:
         # process putting its own shards (`place`, `keys`); in one process JAX places them.
         self.processes = jax.process_count()
         jit_init, jit_step, jit_eval = {}, {}, {}
+        self._template: TrainState | None = None
         self.state_shardings = None
         self.key_shardings = None
         self.sharded_axis = None
@@ -82,7 +83,8 @@ class Trainer:
             sharder = sharding.Sharder(self.devices, self.sharded_axis)
             if self.sharded_axis == "envs":
                 self.ppo.shard_envs = sharder.constrain
-            self.state_shardings = sh = sharder.state(template(cfg))
+            self._template = template(cfg)
+            self.state_shardings = sh = sharder.state(self._template)
             rep, seeds = sharder.replicated, sharder.seeds
             self.key_shardings = seeds
             jit_init = {"in_shardings": (seeds,), "out_shardings": sh}
@@ -185,13 +187,23 @@ class Trainer:
                 ("evaluate", self._evaluate, (ts, eval_keys(self.cfg, 0)))]
 
     def template(self) -> TrainState:
-        """A state of the right structure (for restoring checkpoints), without computing it."""
-        return template(self.cfg)
+        """A state of the right structure (for restoring checkpoints), without computing it: the
+        shapes of jitted ``init``, whose trace its first call then reuses (tracing the resets of
+        an MJX model takes seconds)."""
+        if self._template is None:
+            self._template = self.init.eval_shape(seed_keys(self.cfg))
+        return self._template
+
+
+_TEMPLATES: dict[config.Config, TrainState] = {}
 
 
 def template(cfg: config.Config) -> TrainState:
-    """The structure of ``cfg``'s training state (all seeds), from shapes alone (nothing compiles)."""
-    return jax.eval_shape(jax.vmap(PPO(cfg).init), seed_keys(cfg))
+    """The structure of ``cfg``'s training state (all seeds), from shapes alone (nothing compiles);
+    once per config and process."""
+    if cfg not in _TEMPLATES:
+        _TEMPLATES[cfg] = jax.eval_shape(jax.vmap(PPO(cfg).init), seed_keys(cfg))
+    return _TEMPLATES[cfg]
 
 
 _TRAINERS: dict[config.Config, Trainer] = {}

@@ -75,11 +75,15 @@ class BatchedEnv:
         episodes have a fixed length). Only the first episode of each env is shortened.
         """
         k_env, k_pool, k_next, k_step = jax.random.split(key, 4)
-        env = jax.vmap(self.task.reset)(jax.random.split(k_env, self.num_envs))
+        # One batch of resets for both (one trace and one compiled reset instead of two).
+        keys = jnp.concatenate([jax.random.split(k_env, self.num_envs),
+                                jax.random.split(k_pool, self.pool_size)])
+        both = jax.vmap(self.task.reset)(keys)
+        env = jax.tree.map(lambda x: x[:self.num_envs], both)
+        pool = jax.tree.map(lambda x: x[self.num_envs:], both)
         if stagger:
             steps = jax.random.randint(k_step, (self.num_envs,), 0, self.task.episode_length)
             env = env.replace(step=steps.astype(env.step.dtype))
-        pool = jax.vmap(self.task.reset)(jax.random.split(k_pool, self.pool_size))
         return BatchState(env=env, pool=pool, key=k_next)
 
     def step(self, state: BatchState, action: jax.Array) -> tuple[BatchState, StepInfo]:
