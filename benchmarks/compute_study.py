@@ -178,6 +178,8 @@ def report(out: pathlib.Path, episodes: int, reps: int, mode: str = "mean",
     doc: dict[str, Any] = {"mode": mode, "tasks": {}}
     for task in tasks:
         ppo_dir, wide_dir = run_dir(out, task, "ppo"), run_dir(out, task, "ppo-wide")
+        wide1 = run_dir(out, task, "ppo-wide1")  # tree-m1's PPO at equal task steps, where complete
+        wide1 = wide1 if (wide1 / "summary.json").is_file() else wide_dir
         rows = []
         for arm in ARM_NAMES:
             d = run_dir(out, task, arm)
@@ -202,8 +204,7 @@ def report(out: pathlib.Path, episodes: int, reps: int, mode: str = "mean",
                    "seeds": len(s), "per_seed": s.tolist()}
             base_env = (per_seed_at(ppo_dir, mode=mode)
                         if arm not in ("ppo", *WIDE) and ppo_dir.is_dir() else None)
-            wide1 = run_dir(out, task, "ppo-wide1")
-            against = wide1 if arm == "tree-m1" and (wide1 / "summary.json").is_file() else wide_dir
+            against = wide1 if arm == "tree-m1" else wide_dir
             base_task = (per_seed_at(against, "task_steps", task_steps, mode)
                          if arm not in ("ppo", *WIDE, "ppo+tree") and against.is_dir() else None)
             base_time = (per_seed_at(against, "time", seconds, mode)

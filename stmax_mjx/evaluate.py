@@ -251,10 +251,7 @@ def load_policy(run_dir: pathlib.Path | str, checkpoint: int | None = None,
     n = cfg.train.num_seeds
     if not 0 <= seed_index < n:
         raise EvalError(f"--seed-index {seed_index}: the run has {n} seed(s) (0..{n - 1})")
-    key = (run_cfg, "template")
-    if key not in _COMPILED:
-        _COMPILED[key] = train.template(run_cfg)
-    ts, meta = ckpt.load(path, _COMPILED[key], expect={"task": cfg.task, "num_seeds": n})
+    ts, meta = ckpt.load(path, train.template(run_cfg), expect={"task": cfg.task, "num_seeds": n})
     one = jax.tree.map(lambda x: x[seed_index], {"net": ts.params, "obs_stats": ts.obs_stats})
     if tree:
         one["net"] = _tree_params(one["net"], run_cfg, cfg, config.parse_set(list(tree))["tree"])
