@@ -51,7 +51,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import learning  # noqa: E402
 
-from stmax_mjx import config, runs, train  # noqa: E402
+from stmax_mjx import checkpoint, config, runs, train  # noqa: E402
 
 # Per task: env-step budget B, the tree shape and its edge steps.
 ARMS: dict[str, dict[str, Any]] = {
@@ -132,8 +132,8 @@ def tree_at_eval_scores(out: pathlib.Path, task: str, episodes: int) -> np.ndarr
     if cache.is_file():
         return np.asarray(json.loads(cache.read_text())["per_seed"], np.float64)
     d = run_dir(out, task, "ppo")
-    if not (d / "summary.json").is_file():
-        return None
+    if not (d / "summary.json").is_file() or not checkpoint.list_checkpoints(d / "checkpoints"):
+        return None  # not trained, or its checkpoints not kept (a study packed without them)
     cfg = train.load_run_config(d)
     tree = [*shape_overrides(task, ARMS[task]["edge_steps"]), "tree.beta_init=1"]
     scores = []
@@ -147,13 +147,14 @@ def tree_at_eval_scores(out: pathlib.Path, task: str, episodes: int) -> np.ndarr
 
 
 def interval(scores: dict[str, np.ndarray], reps: int) -> dict[str, tuple[float, float, float]]:
-    """IQM and its 95% stratified-bootstrap interval per arm (rliable); scores (seeds,)."""
+    """IQM and its 95% stratified-bootstrap interval per arm (rliable, a fixed bootstrap seed: a
+    report is reproducible); scores (seeds,)."""
     from rliable import library as rly
     from rliable import metrics
 
     data = {k: v[:, None] for k, v in scores.items()}
     point, ci = rly.get_interval_estimates(data, lambda s: np.array([metrics.aggregate_iqm(s)]),
-                                           reps=reps)
+                                           reps=reps, random_state=np.random.RandomState(0))
     return {k: (float(point[k][0]), float(ci[k][0, 0]), float(ci[k][1, 0])) for k in data}
 
 
@@ -163,7 +164,8 @@ def improvement(x: np.ndarray, y: np.ndarray, reps: int) -> tuple[float, float, 
     from rliable import metrics
 
     point, ci = rly.get_interval_estimates({"x,y": (x[:, None], y[:, None])},
-                                           metrics.probability_of_improvement, reps=reps)
+                                           metrics.probability_of_improvement, reps=reps,
+                                           random_state=np.random.RandomState(0))
     lo, hi = np.ravel(ci["x,y"])
     return float(point["x,y"]), float(lo), float(hi)
 
