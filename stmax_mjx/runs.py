@@ -60,9 +60,11 @@ class MetricsLog:
             f.write(json.dumps(record) + "\n")
 
     def truncate(self, iteration: int) -> None:
-        """Drop records after ``iteration`` (a resumed run recomputes them). metrics.jsonl is
-        replaced atomically: a process killed meanwhile keeps every record it had."""
-        records = [r for r in read_metrics(self.dir) if r["iteration"] <= iteration]
+        """Drop records after ``iteration`` and its records other than training's (its evaluation
+        and hook records, which come after its checkpoint: a resumed run recomputes them all).
+        metrics.jsonl is replaced atomically: a process killed meanwhile keeps every record it had."""
+        records = [r for r in read_metrics(self.dir)
+                   if r["iteration"] < iteration or (r["iteration"] == iteration and r["kind"] == "train")]
         tmp = self.dir / f".{self.JSONL}.tmp-{os.getpid()}"
         with open(tmp, "w") as f:
             f.write("".join(json.dumps(r) + "\n" for r in records))

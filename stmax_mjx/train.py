@@ -363,7 +363,7 @@ def _train(cfg: config.Config, out: pathlib.Path | str, *, force: bool, progress
         if main:
             print(f"resuming from iteration {start} ({start * cfg.batch_size} env steps per seed, "
                   f"{got['name']})", file=sys.stderr)
-        log.truncate(start)  # the records after the checkpoint actually used
+        log.truncate(start)  # the records after the checkpoint actually used, and its evaluation
         prior_time = float(ck_meta.get("time", 0.0))
     else:
         start, prior_time = 0, 0.0
@@ -433,19 +433,28 @@ def _train(cfg: config.Config, out: pathlib.Path | str, *, force: bool, progress
                       "hooks=stmax_mjx.variance.hooks(cfg) to train() (no variance rows are written)",
                       stacklevel=2)
     announced = None  # (processes other than 0) the iteration of the last checkpoint gathered
-    for it in range(start + k, end + 1, k):  # `it`: the last iteration of the call
-        ts, metrics = trainer.run_iteration(ts)
-        records = finish(it, metrics)
-        if announced is not None:  # this call's collectives ran with process 0: it saved before
-            distributed.note_checkpoint(out, announced)
-            announced = None
-        do_eval = bool(cfg.eval.every) and (it % cfg.eval.every == 0 or it == n_iter)
-        do_ckpt = it % cfg.train.checkpoint_every == 0 or it == end
-        if not (do_eval or do_ckpt or hooks):
-            continue
+
+    def after_call(it: int, records: list[dict[str, Any]], save: bool) -> None:
+        """The work after the call that ended with iteration ``it``: its checkpoint (``save``),
+        then its evaluation and hooks. The checkpoint comes first, so that a run stopped while
+        evaluating resumes from it (and evaluates again: `MetricsLog.truncate`)."""
+        nonlocal announced, last_eval
         env_steps = it * steps_per_iter
+        if save and processes > 1:  # whole host arrays, gathered by every process
+            whole = distributed.gather(ts)
+            if main:
+                checkpoint.save(ckpt_dir, it, whole, {**meta, "env_steps": env_steps,
+                                                      "time": prior_time + time.perf_counter() - t0},
+                                keep=cfg.train.keep_checkpoints)
+                distributed.note_checkpoint(out, it)
+            else:
+                announced = it
+        elif save:
+            checkpoint.save(ckpt_dir, it, ts, {**meta, "env_steps": env_steps,
+                                               "time": prior_time + time.perf_counter() - t0},
+                            keep=cfg.train.keep_checkpoints)
         elapsed = prior_time + time.perf_counter() - t0
-        if do_eval:
+        if evaluates(it):
             returns = trainer.evaluate(ts, eval_keys(cfg, it))
             for mode, r in returns.items():
                 records.append(eval_record(r, mode, it, env_steps, elapsed,
@@ -458,19 +467,26 @@ def _train(cfg: config.Config, out: pathlib.Path | str, *, force: bool, progress
             for hook in hooks:
                 for r in hook(call) or ():
                     log.write(_hook_record(r, call))
-        if do_ckpt and processes > 1:  # whole host arrays, gathered by every process
-            whole = distributed.gather(ts)
-            if main:
-                checkpoint.save(ckpt_dir, it, whole, {**meta, "env_steps": env_steps,
-                                                      "time": prior_time + time.perf_counter() - t0},
-                                keep=cfg.train.keep_checkpoints)
-                distributed.note_checkpoint(out, it)
-            else:
-                announced = it
-        elif do_ckpt:
-            checkpoint.save(ckpt_dir, it, ts, {**meta, "env_steps": env_steps,
-                                               "time": prior_time + time.perf_counter() - t0},
-                            keep=cfg.train.keep_checkpoints)
+
+    def evaluates(it: int) -> bool:
+        return bool(cfg.eval.every) and (it % cfg.eval.every == 0 or it == n_iter)
+
+    if resume and (evaluates(start) or hooks):  # the checkpoint's evaluation and hooks, again
+        def call_records() -> list[dict[str, Any]]:
+            return [r for r in read_metrics(out)
+                    if r["kind"] == "train" and start - k < r["iteration"] <= start]
+
+        after_call(start, distributed.from_main(call_records), save=False)
+        t_mark = time.perf_counter()
+    for it in range(start + k, end + 1, k):  # `it`: the last iteration of the call
+        ts, metrics = trainer.run_iteration(ts)
+        records = finish(it, metrics)
+        if announced is not None:  # this call's collectives ran with process 0: it saved before
+            distributed.note_checkpoint(out, announced)
+            announced = None
+        do_ckpt = it % cfg.train.checkpoint_every == 0 or it == end
+        if evaluates(it) or do_ckpt or hooks:
+            after_call(it, records, do_ckpt)
         t_mark = time.perf_counter()
     if bar is not None:
         bar.close()

@@ -101,6 +101,30 @@ def test_resume_reproduces_uninterrupted_run(full_run, tmp_path):
     assert_same_run(full_run, out)
 
 
+def test_stopped_while_evaluating_resumes_from_that_checkpoint(full_run, tmp_path, monkeypatch):
+    """Killed while evaluating iteration 4 (its checkpoint is written before the evaluation) and
+    resumed: it goes on from checkpoint 4, evaluates iteration 4 again (the partial run's records
+    of it dropped), and is the uninterrupted run, bit for bit."""
+    evaluate = train.Trainer.evaluate
+    calls = []
+
+    def killed_in_second_evaluation(self, ts, keys):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return evaluate(self, ts, keys)
+
+    out = tmp_path / "resumed"
+    with monkeypatch.context() as m, pytest.raises(KeyboardInterrupt):
+        m.setattr(train.Trainer, "evaluate", killed_in_second_evaluation)
+        train.train(_cfg(), out, progress=False)
+    assert checkpoint.find(out / "checkpoints").name == "ckpt_00000004.msgpack"
+    assert [r["iteration"] for r in train.read_metrics(out) if r["kind"] == "eval"] == [2, 2]
+    train.train(_cfg(), out, progress=False, resume=True)
+    assert [r["iteration"] for r in _train_rows(out)] == [1, 2, 3, 4, 5, 6]
+    assert_same_run(full_run, out)
+
+
 # The compiled sizes of tests/test_eval_record.py's `tree_run` (its TINY + TREE; the keys that
 # differ only steer the host loop): its training iteration is the same executable.
 TREE = ["tree.depth=1", "tree.branching=[4]", "train.total_env_steps=256"]
@@ -253,8 +277,9 @@ def test_interrupted_write_leaves_last_checkpoint_loadable(full_run, tmp_path, m
 
 
 def test_resume_killed_while_dropping_records_keeps_the_earlier_ones(tmp_path, monkeypatch):
-    """A resume drops the records after its checkpoint; killed while it does, it keeps every record
-    it had (metrics.jsonl is replaced atomically), and the next resume drops them."""
+    """A resume drops the records after its checkpoint and the checkpoint's evaluation (which it
+    redoes); killed while it does, it keeps every record it had (metrics.jsonl is replaced
+    atomically), and the next resume drops them."""
     import os
 
     log = train.MetricsLog(tmp_path)
@@ -267,7 +292,7 @@ def test_resume_killed_while_dropping_records_keeps_the_earlier_ones(tmp_path, m
         log.truncate(2)  # killed before the new file takes the old one's place
     assert train.read_metrics(tmp_path) == records
     log.truncate(2)
-    assert train.read_metrics(tmp_path) == records[:3]
+    assert train.read_metrics(tmp_path) == records[:2]  # train 1 and 2
     assert [p.name for p in tmp_path.iterdir() if not p.name.startswith(".")] == ["metrics.jsonl"]
 
 
