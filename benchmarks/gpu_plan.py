@@ -101,6 +101,19 @@ def _study_jobs(preset: str) -> list[tuple[str, list[str]]]:
 
 STUDY = "compute_study.py"  # a job whose arguments start with this runs that script, not learning.py
 
+
+def _ratio_jobs() -> list[tuple[str, list[str]]]:
+    """`ratio_study.py`'s arms (ppo.ratio_clip x tree.update_leaf by estimator, depth 2, [8, 2], 5
+    seeds, the CPU preset's 1M env steps per seed) as learning.py jobs, one per task and arm."""
+    import ratio_study
+
+    return [(f"{task}-{ratio_study.arm_name(arm)}",
+             [task, "--preset", "cpu", "--seeds", "5", "--steps", "1000000", "--depths", "2",
+              "--branching", "8,2", "--tag", f"{arm['ratio_clip']}-{arm['update_leaf']}",
+              "--set", f"tree.estimator={arm['estimator']}", f"ppo.ratio_clip={arm['ratio_clip']}",
+              f"tree.update_leaf={arm['update_leaf']}", "eval.every=20", "train.checkpoint_every=20"])
+            for task in ratio_study.TASKS for arm in ratio_study.arms()]
+
 # name -> [(job, learning.py arguments)], in priority order.
 PLANS: dict[str, list[tuple[str, list[str]]]] = {
     "estimators": undistilled([
@@ -133,6 +146,7 @@ PLANS: dict[str, list[tuple[str, list[str]]]] = {
     "distill": _distill_jobs(),  # docs/benchmarks.md, "Distillation and the tree-free policy"
     "compute": _study_jobs("cpu"),  # docs/learning.md, "Equal compute" (the CPU preset's configs)
     "compute-gpu": _study_jobs("gpu"),  # the same study at the GPU configs (2048 envs per seed)
+    "ratio": _ratio_jobs(),  # ratio_study.py's arms (docs/algorithm.md, "The loss")
     "smoke": [  # a few seconds on a CPU: checks the plan machinery
         ("tiny", ["pendulum-swingup", "--preset", "cpu", "--seeds", "1", "--steps", "2048",
                   "--depths", "0", "--set", "eval.every=0", "network.policy_hidden=[8]",

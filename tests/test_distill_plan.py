@@ -204,3 +204,25 @@ def test_commands_of_undistilled_tree_runs_pin_distillation_off():
         for job, largs in gpu_plan.PLANS[plan]:
             for cfg in learning.configs(learning.parser().parse_args(largs)):
                 assert cfg.tree.distill_coef == 0.0, (plan, job)
+
+
+def test_ratio_plan_runs_every_arm_of_the_ratio_study_once():
+    """`gpu_plan.py ratio`: per task (cartpole-swingup, pendulum-swingup) the six arms written out
+    here (exact x {parts, joint} x {current, acting}, snis x {current, acting}), each at depth 2
+    with widths [8, 2], the CPU preset, 5 seeds and 1M env steps; run folders unique."""
+    want = {(task, est, clip, leaf) for task in ("cartpole-swingup", "pendulum-swingup")
+            for est, clip, leaf in [("exact", "parts", "current"), ("exact", "parts", "acting"),
+                                    ("exact", "joint", "current"), ("exact", "joint", "acting"),
+                                    ("snis", "parts", "current"), ("snis", "parts", "acting")]}
+    seen, folders = set(), []
+    for job, largs in gpu_plan.PLANS["ratio"]:
+        (cfg,) = learning.configs(learning.parser().parse_args(largs))
+        assert cfg.tree.depth == 2 and cfg.tree.shape_branching() == (8, 2), job
+        assert cfg.train.num_seeds == 5 and cfg.train.total_env_steps == 1_000_000, job
+        assert cfg.env.num_envs == 64 and cfg.ppo.num_steps == 32, job
+        key = (cfg.task, cfg.tree.estimator, cfg.ppo.ratio_clip, cfg.tree.update_leaf)
+        assert key not in seen, job
+        seen.add(key)
+        folders.append(f"{job}/{learning.run_name(cfg)}")
+    assert seen == want
+    assert len(set(folders)) == len(folders)
