@@ -13,7 +13,8 @@ conditional means (`stmax_mjx.variance.mixing`: the branches' noise removed), av
 states: the leaf score (the run's learned leaf where it has one, else its critic) and the
 normalised observation (summed over its entries). The JSON and the table give each curve
 relative to h = 0, its peak (a root action's effect can grow before it fades), the rate lambda per
-control step fitted after the peak (spread ~ lambda^(2h)), its half-life in control steps and
+control step fitted after the peak (spread ~ lambda^(2h); nan where the horizon shows no fall)
+with a 95% bootstrap interval over root states, its half-life in control steps and
 seconds, and the shape (gamma * lambda)^(2 d m) of the variance bound at depth d with m =
 ``--hold`` edge steps.
 The parameters are those of ``--seed-index``'s seed in the run's newest readable checkpoint.
@@ -44,7 +45,7 @@ FEATURES = ("leaf", "obs")
 
 def measure(policy: evaluate.Policy, behaviour: str, hold: int, horizon: int, states: int,
             candidates: int, replicates: int, warmup: int, seed: int) -> dict[str, np.ndarray]:
-    """``{feature: (horizon + 1,) spread}`` of `policy` (see the module docstring)."""
+    """``{feature: (states, horizon + 1) spreads}`` of `policy` (see the module docstring)."""
     task, model = policy.task, policy.model
     net, stats = policy.params["net"], policy.params["obs_stats"]
     lo, hi = model.action_low, model.action_high
@@ -76,8 +77,8 @@ def measure(policy: evaluate.Policy, behaviour: str, hold: int, horizon: int, st
         s, _ = jax.lax.scan(warm, s, jax.random.split(k_warm, warmup))
         roots = jax.vmap(lambda st, k: jax.vmap(lambda kk: propose(st, kk))(
             jax.random.split(k, candidates)))(s, jax.random.split(k_root, states))
-        return {name: mixing.mean_spread(task.step, behave, f, s, roots, k_tree, horizon, hold,
-                                         replicates)
+        return {name: mixing.state_spreads(task.step, behave, f, s, roots, k_tree, horizon, hold,
+                                           replicates)
                 for name, f in features.items()}
 
     return {k: np.asarray(v, np.float64) for k, v in jax.device_get(run(jax.random.key(seed))).items()}
@@ -124,19 +125,26 @@ def main(argv: list[str] | None = None) -> int:
         "warmup": args.warmup,
         "control_timestep": dt, "gamma": gamma, "features": {}}
     rows = []
-    for name, s in curves.items():
-        fit = mixing.fit_rate(s)
+    for name, per_state in curves.items():
+        s = per_state.mean(0)
+        fit = {**mixing.fit_rate(s), **mixing.rate_interval(per_state, seed=args.seed)}
         payload["features"][name] = {"spread": s.tolist(), "relative": (s / s[0]).tolist(), **fit,
                                      "half_life_s": fit["half_life"] * dt}
         bound = {d: (gamma * fit["rate"]) ** (2 * d * args.hold) for d in (1, 2, 4, 8)}
         payload["features"][name]["bound_shape"] = {str(d): v for d, v in bound.items()}
-        rows.append({"feature": name, "peak": fit["peak_step"], "rate": fit["rate"],
+        rows.append({"task": policy.task.name, "behaviour": args.behaviour, "hold": args.hold,
+                     "horizon": args.horizon, "feature": name, "peak": fit["peak_step"],
+                     "peak_s": fit["peak_step"] * dt, "rate": fit["rate"],
+                     "rate_ci": fit["rate_ci"], "found": fit["found"],
+                     "rate_text": f"{fit['rate']:.4f} [{fit['rate_ci'][0]:.4f}, {fit['rate_ci'][1]:.4f}]",
                      "half": fit["half_life"],
                      "half_s": fit["half_life"] * dt,
                      **{f"rel{h}": s[h] / s[0] for h in (1, 10, args.horizon) if h <= args.horizon},
                      **{f"b{d}": v for d, v in bound.items()}})
+    payload["rows"] = rows
     write_json(out, payload)
-    cols = [("feature", "feature", ""), ("peak", "peak h", "d"), ("rate", "lambda per step", ".4f"),
+    cols = [("feature", "feature", ""), ("peak", "peak h", "d"), ("peak_s", "peak (s)", ".2f"),
+            ("rate_text", "lambda per step [95%]", ""), ("found", "resamples with a fall", ".2f"),
             ("half", "half-life (steps)", ".1f"), ("half_s", "half-life (s)", ".3f"),
             *[(f"rel{h}", f"spread at h={h} / h=0", ".3g") for h in (1, 10, args.horizon)
               if h <= args.horizon],

@@ -53,7 +53,8 @@ import yaml
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
-DOCS = (ROOT / "docs" / "benchmarks.md", ROOT / "docs" / "learning.md", ROOT / "README.md")
+DOCS = (ROOT / "docs" / "benchmarks.md", ROOT / "docs" / "learning.md", ROOT / "docs" / "variance.md",
+        ROOT / "README.md")
 MIB = 2**20
 MANIFEST = "manifest.json"
 _BLOCK = re.compile(r"(<!-- report:([\w.-]+) -->\n)(.*?)(<!-- /report -->)", re.S)
@@ -586,6 +587,24 @@ def lookahead(results: pathlib.Path) -> str:
          "task steps / decision", "look-ahead (s)", "return (mean ± std over episodes)", "IQM"], rows))
 
 
+def mixing(results: pathlib.Path) -> str:
+    """`benchmarks/mixing.py`: the behaviour's mixing on trained runs, one row per (run, behaviour,
+    hold, feature), files in their ``order``; each file's manifest entry names how its run was
+    trained (``note``)."""
+    srcs, rows = Sources(), []
+    for e in some(results, "mixing"):
+        src, data = speed_run(results, e.rel)
+        if e.get("note"):
+            src.note = f"{src.note} {e['note']}".strip()
+        ref = srcs.ref(src)
+        rows += [[ref, r["task"], r["behaviour"], str(r["hold"]), r["feature"], f"{r['peak_s']:.2f}",
+                  f"{r['rate']:.3f} [{r['rate_ci'][0]:.3f}, {r['rate_ci'][1]:.3f}]", f"{r['half_s']:.3f}",
+                  *(f"{r[f'b{d}']:.3f}" for d in (1, 2, 4))] for r in data]
+    return block_text(srcs, markdown_table(
+        ["cmd", "task", "behaviour", "hold m", "feature", "peak (s)", "lambda per control step [95%]",
+         "half-life (s)", "(gamma lambda)^(2 d m), d = 1", "d = 2", "d = 4"], rows))
+
+
 def learning_gpu_depth0(results: pathlib.Path) -> str:
     """Depth 0 on the GPU: a runs table of every run, in ``order``, and the evaluations side by side
     of the runs with a ``column`` (its title)."""
@@ -931,6 +950,7 @@ BLOCKS: dict[str, Callable[[pathlib.Path], str]] = {
     "train-speed-cpu": train_speed_cpu,
     "scaling-cpu": scaling_cpu,
     "lookahead": lookahead,
+    "mixing": mixing,
     "compute-study": compute_study,
     "learning-gpu-depth0": learning_gpu_depth0,
     "learning-gpu-depth": learning_gpu_depth,

@@ -79,13 +79,22 @@ def test_spread_is_zero_in_expectation_where_the_root_action_does_not_matter():
 
 def test_fit_reads_the_run_after_the_peak_above_the_floor():
     spread = np.array([1.0, 0.25, 0.0625, 0.001, 0.02])
-    fit = mixing.fit_rate(spread)
+    fit = mixing.fit_rate(spread, min_steps=2)
     assert fit["fitted_steps"] == 3 and fit["peak_step"] == 0 and abs(fit["rate"] - 0.5) < 1e-9
     rising = np.array([0.1, 0.5, 4.0, 1.0, 0.25, -0.01])  # grows for 2 steps, then falls by 4
-    fit = mixing.fit_rate(rising)
+    fit = mixing.fit_rate(rising, min_steps=2)
     assert fit["peak_step"] == 2 and fit["fitted_steps"] == 3 and abs(fit["rate"] - 0.5) < 1e-9
-    assert mixing.fit_rate(np.ones(4))["half_life"] == float("inf")
+    assert mixing.fit_rate(np.ones(6))["half_life"] == float("inf")
     assert np.isnan(mixing.fit_rate(np.array([1.0, 0.0]))["rate"])
     with pytest.raises(ValueError, match="replicates"):
         mixing.candidate_spread(_step, _noise, lambda x: x, np.zeros(DIM), np.zeros((K, DIM)),
                                 jax.random.key(0), 3, replicates=1)
+
+
+def test_no_rate_where_the_horizon_shows_no_fall_and_the_interval_covers_the_rate():
+    assert np.isnan(mixing.fit_rate(np.array([1.0, 2.0, 4.0, 8.0, 7.0, 6.0]))["rate"])  # peak at 3
+    s, a = _roots(jax.random.key(6), b=64)
+    per = np.asarray(mixing.state_spreads(_step, _noise, lambda x: x, s, a, jax.random.key(7), 12,
+                                          replicates=256))
+    ci = mixing.rate_interval(per, reps=200)
+    assert ci["found"] == 1.0 and ci["rate_ci"][0] < LAM < ci["rate_ci"][1]

@@ -71,35 +71,57 @@ def candidate_spread(step: Step, behave: Behave, feature: Feature, state: Any,
     return jnp.concatenate([spread(states)[None], after.reshape(-1)[:horizon]])
 
 
+def state_spreads(step: Step, behave: Behave, feature: Feature, states: Any,
+                  root_actions: jax.Array, key: jax.Array, horizon: int, hold: int = 1,
+                  replicates: int = 16) -> jax.Array:
+    """`candidate_spread` at each of a batch of root ``states`` (B, ...) with ``root_actions``
+    (B, K, A): ``(B, horizon + 1)``."""
+    keys = jax.random.split(key, root_actions.shape[0])
+    return jax.vmap(lambda s, a, k: candidate_spread(step, behave, feature, s, a, k, horizon, hold,
+                                                     replicates))(states, root_actions, keys)
+
+
 def mean_spread(step: Step, behave: Behave, feature: Feature, states: Any,
                 root_actions: jax.Array, key: jax.Array, horizon: int, hold: int = 1,
                 replicates: int = 16) -> jax.Array:
-    """`candidate_spread` averaged over a batch of root ``states`` (B, ...) with ``root_actions``
-    (B, K, A): ``(horizon + 1,)``."""
-    keys = jax.random.split(key, root_actions.shape[0])
-    per = jax.vmap(lambda s, a, k: candidate_spread(step, behave, feature, s, a, k, horizon, hold,
-                                                    replicates))(states, root_actions, keys)
-    return jnp.mean(per, axis=0)
+    """`state_spreads` averaged over the root states: ``(horizon + 1,)``."""
+    return jnp.mean(state_spreads(step, behave, feature, states, root_actions, key, horizon, hold,
+                                  replicates), axis=0)
 
 
-def fit_rate(spread: np.ndarray, rel_floor: float = 1e-2) -> dict[str, Any]:
+def fit_rate(spread: np.ndarray, rel_floor: float = 1e-2, min_steps: int = 5) -> dict[str, Any]:
     """``lambda`` per control step from a spread curve (`mean_spread`): ``exp(slope / 2)`` of the
     least-squares line of ``log spread`` against ``h`` from the curve's peak (``peak_step``: a root
     action's effect can grow before it fades, e.g. a small push that decides a swing) over the run
     of entries that follow it above ``rel_floor`` times the peak (where the estimate still stands
     above its noise), with ``half_life``: the control steps in which the spread halves
-    (``log 2 / -slope``; inf where it does not fall)."""
+    (``log 2 / -slope``; inf where it does not fall). Fewer than ``min_steps`` such entries (the
+    peak at the end of the horizon: no fall seen) give a rate of nan."""
     s = np.asarray(spread, np.float64)
     peak = int(np.argmax(s))
     tail = s[peak:]
     above = tail > rel_floor * tail[0] if tail[0] > 0 else np.zeros(len(tail), bool)
     n = len(tail) if above.all() else int(np.argmin(above))  # the leading run after the peak
     out = {"peak_step": peak, "fitted_steps": n}
-    if n < 2:
+    if n < max(2, min_steps):
         return {"rate": float("nan"), "slope": float("nan"), "half_life": float("nan"), **out}
     slope = float(np.polyfit(np.arange(n), np.log(tail[:n]), 1)[0])
     return {"rate": float(np.exp(slope / 2)), "slope": slope,
             "half_life": float(np.log(2) / -slope) if slope < 0 else float("inf"), **out}
 
 
-__all__ = ["candidate_spread", "fit_rate", "mean_spread"]
+def rate_interval(per_state: np.ndarray, reps: int = 1000, seed: int = 0, **fit: Any
+                  ) -> dict[str, Any]:
+    """95% percentile-bootstrap interval of `fit_rate`'s rate over the root states of
+    ``per_state`` (B, H + 1) (`state_spreads`), resampled with replacement; ``found``: the share of
+    resamples with a rate (the others saw no fall)."""
+    rng = np.random.default_rng(seed)
+    b = per_state.shape[0]
+    rates = np.array([fit_rate(per_state[rng.integers(0, b, b)].mean(0), **fit)["rate"]
+                      for _ in range(reps)])
+    ok = rates[np.isfinite(rates)]
+    lo, hi = np.percentile(ok, [2.5, 97.5]) if len(ok) else (float("nan"), float("nan"))
+    return {"rate_ci": [float(lo), float(hi)], "found": float(len(ok) / reps)}
+
+
+__all__ = ["candidate_spread", "fit_rate", "mean_spread", "rate_interval", "state_spreads"]
