@@ -114,6 +114,23 @@ def _ratio_jobs() -> list[tuple[str, list[str]]]:
               f"tree.update_leaf={arm['update_leaf']}", "eval.every=20", "train.checkpoint_every=20"])
             for task in ratio_study.TASKS for arm in ratio_study.arms()]
 
+# The paper's gradient (docs/variance.md): runs with a learned leaf score, whose parameters get the
+# policy gradient that SoftTreeMax's variance bound is about, by variant and behaviour, depths 1 to
+# 4 (widths 8, 2, 2, 2; at depth 1 the variant and the behaviour change nothing, so only C with the
+# proposal trains it), 5 seeds, every evaluated checkpoint kept for `stmax variance --at-return`.
+LEAF_SET = ["tree.leaf=learned", "eval.every=10", "train.checkpoint_every=10",
+            "train.keep_checkpoints=100000"]
+
+
+def _leaf_jobs() -> list[tuple[str, list[str]]]:
+    return [(f"cartpole-leaf-{variant}-{behaviour}",
+             ["cartpole-swingup", "--preset", "cpu", "--seeds", "5", "--steps", "327680",
+              "--depths", "1,2,3,4" if (variant, behaviour) == ("C", "proposal") else "2,3,4",
+              "--branching", "8,2,2,2", "--tag", f"leaf-{behaviour}",
+              "--set", *LEAF_SET, f"tree.variant={variant}", f"tree.behaviour={behaviour}"])
+            for variant in ("C", "E") for behaviour in ("proposal", "uniform")]
+
+
 # name -> [(job, learning.py arguments)], in priority order.
 PLANS: dict[str, list[tuple[str, list[str]]]] = {
     "estimators": undistilled([
@@ -147,6 +164,7 @@ PLANS: dict[str, list[tuple[str, list[str]]]] = {
     "compute": _study_jobs("cpu"),  # docs/learning.md, "Equal compute" (the CPU preset's configs)
     "compute-gpu": _study_jobs("gpu"),  # the same study at the GPU configs (2048 envs per seed)
     "ratio": _ratio_jobs(),  # ratio_study.py's arms (docs/algorithm.md, "The loss")
+    "leaf": _leaf_jobs(),  # runs for the leaf gradient's variance by depth (docs/variance.md)
     "smoke": [  # a few seconds on a CPU: checks the plan machinery
         ("tiny", ["pendulum-swingup", "--preset", "cpu", "--seeds", "1", "--steps", "2048",
                   "--depths", "0", "--set", "eval.every=0", "network.policy_hidden=[8]",

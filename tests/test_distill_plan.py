@@ -226,3 +226,25 @@ def test_ratio_plan_runs_every_arm_of_the_ratio_study_once():
         folders.append(f"{job}/{learning.run_name(cfg)}")
     assert seen == want
     assert len(set(folders)) == len(folders)
+
+
+def test_leaf_plan_trains_a_learned_leaf_by_variant_behaviour_and_depth():
+    """`gpu_plan.py leaf`: cartpole-swingup with a learned leaf, every evaluated checkpoint kept
+    (for `stmax variance --at-return`): C with the proposal at depths 1 to 4, and C/uniform,
+    E/proposal, E/uniform at depths 2 to 4 (at depth 1 they train as C/proposal), widths
+    8, 2, 2, 2 cut to the depth, 5 seeds; run folders unique."""
+    want = {("C", "proposal", 1)} | {(v, b, d) for v in "CE" for b in ("proposal", "uniform")
+                                     for d in (2, 3, 4)}
+    seen, folders = set(), []
+    for job, largs in gpu_plan.PLANS["leaf"]:
+        for cfg in learning.configs(learning.parser().parse_args(largs)):
+            assert cfg.task == "cartpole-swingup" and cfg.tree.leaf == "learned", job
+            assert cfg.tree.shape_branching() == (8, 2, 2, 2)[:cfg.tree.depth], job
+            assert cfg.train.num_seeds == 5 and cfg.eval.every == cfg.train.checkpoint_every, job
+            assert cfg.train.keep_checkpoints >= cfg.num_iterations // cfg.train.checkpoint_every, job
+            key = (cfg.tree.variant, cfg.tree.behaviour, cfg.tree.depth)
+            assert key not in seen, job
+            seen.add(key)
+            folders.append(f"{job}/{learning.run_name(cfg)}")
+    assert seen == want
+    assert len(set(folders)) == len(folders)
