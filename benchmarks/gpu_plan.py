@@ -122,13 +122,26 @@ LEAF_SET = ["tree.leaf=learned", "eval.every=10", "train.checkpoint_every=10",
             "train.keep_checkpoints=100000"]
 
 
+# Held edges for look-ahead that spans 0.04 to 1 s (depth x edge steps x control step): C with the
+# proposal, (task, edge steps, depths).
+LEAF_HELD = (("cartpole-swingup", 4, "1,2,3,4"), ("cartpole-swingup", 16, "1,2"),
+             ("pendulum-swingup", 16, "1,2,3"))
+
+
 def _leaf_jobs() -> list[tuple[str, list[str]]]:
-    return [(f"cartpole-leaf-{variant}-{behaviour}",
-             ["cartpole-swingup", "--preset", "cpu", "--seeds", "5", "--steps", "327680",
-              "--depths", "1,2,3,4" if (variant, behaviour) == ("C", "proposal") else "2,3,4",
-              "--branching", "8,2,2,2", "--tag", f"leaf-{behaviour}",
-              "--set", *LEAF_SET, f"tree.variant={variant}", f"tree.behaviour={behaviour}"])
+    def job(task, depths, tag, extra):
+        return [task, "--preset", "cpu", "--seeds", "5", "--steps", "327680", "--depths", depths,
+                "--branching", "8,2,2,2", "--tag", tag, "--set", *LEAF_SET, *extra]
+
+    jobs = [(f"cartpole-leaf-{variant}-{behaviour}",
+             job("cartpole-swingup", "1,2,3,4" if (variant, behaviour) == ("C", "proposal") else "2,3,4",
+                 f"leaf-{behaviour}", [f"tree.variant={variant}", f"tree.behaviour={behaviour}"]))
             for variant in ("C", "E") for behaviour in ("proposal", "uniform")]
+    jobs += [(f"{task.split('-')[0]}-leaf-C-proposal-m{m}",
+              job(task, depths, f"leaf-m{m}", ["tree.variant=C", "tree.behaviour=proposal",
+                                               f"tree.edge_steps={m}"]))
+             for task, m, depths in LEAF_HELD]
+    return jobs
 
 
 # name -> [(job, learning.py arguments)], in priority order.

@@ -229,20 +229,27 @@ def test_ratio_plan_runs_every_arm_of_the_ratio_study_once():
 
 
 def test_leaf_plan_trains_a_learned_leaf_by_variant_behaviour_and_depth():
-    """`gpu_plan.py leaf`: cartpole-swingup with a learned leaf, every evaluated checkpoint kept
-    (for `stmax variance --at-return`): C with the proposal at depths 1 to 4, and C/uniform,
-    E/proposal, E/uniform at depths 2 to 4 (at depth 1 they train as C/proposal), widths
-    8, 2, 2, 2 cut to the depth, 5 seeds; run folders unique."""
-    want = {("C", "proposal", 1)} | {(v, b, d) for v in "CE" for b in ("proposal", "uniform")
-                                     for d in (2, 3, 4)}
+    """`gpu_plan.py leaf`: a learned leaf, every evaluated checkpoint kept (for `stmax variance
+    --at-return`): on cartpole-swingup C with the proposal at depths 1 to 4, and C/uniform,
+    E/proposal, E/uniform at depths 2 to 4 (at depth 1 they train as C/proposal); with held edges
+    (C, proposal) cartpole-swingup m = 4 at depths 1 to 4 and m = 16 at 1, 2, pendulum-swingup
+    m = 16 at 1 to 3 (0.04 to 0.96 s of look-ahead); widths 8, 2, 2, 2 cut to the depth, 5 seeds;
+    run folders unique."""
+    cart = "cartpole-swingup"
+    want = {(cart, "C", "proposal", 1, 1)} | {(cart, v, b, d, 1) for v in "CE"
+                                              for b in ("proposal", "uniform") for d in (2, 3, 4)}
+    want |= {(cart, "C", "proposal", d, 4) for d in (1, 2, 3, 4)}
+    want |= {(cart, "C", "proposal", d, 16) for d in (1, 2)}
+    want |= {("pendulum-swingup", "C", "proposal", d, 16) for d in (1, 2, 3)}
     seen, folders = set(), []
     for job, largs in gpu_plan.PLANS["leaf"]:
         for cfg in learning.configs(learning.parser().parse_args(largs)):
-            assert cfg.task == "cartpole-swingup" and cfg.tree.leaf == "learned", job
+            assert cfg.tree.leaf == "learned", job
             assert cfg.tree.shape_branching() == (8, 2, 2, 2)[:cfg.tree.depth], job
             assert cfg.train.num_seeds == 5 and cfg.eval.every == cfg.train.checkpoint_every, job
             assert cfg.train.keep_checkpoints >= cfg.num_iterations // cfg.train.checkpoint_every, job
-            key = (cfg.tree.variant, cfg.tree.behaviour, cfg.tree.depth)
+            key = (cfg.task, cfg.tree.variant, cfg.tree.behaviour, cfg.tree.depth,
+                   cfg.tree.edge_steps)
             assert key not in seen, job
             seen.add(key)
             folders.append(f"{job}/{learning.run_name(cfg)}")
