@@ -570,18 +570,27 @@ def scaling_cpu(results: pathlib.Path) -> str:
          "env steps/s", "efficiency", "iteration (s)", "compile (s)"], rows))
 
 
-def lookahead(results: pathlib.Path) -> str:
-    """`benchmarks/lookahead.py`: a tree at evaluation on trained runs, one row per (run, shape),
-    files in their ``order``; each file's manifest entry names how its run was trained (``note``)."""
+def noted_rows(results: pathlib.Path, block: str, row: Callable[[str, dict], list[str]]
+               ) -> tuple[Sources, list[list[str]]]:
+    """The rows (``row(ref, record)``) of every file of ``block``, in their ``order``, each file's
+    source with its manifest entry's ``note`` (e.g. how its run was trained) added."""
     srcs, rows = Sources(), []
-    for e in some(results, "lookahead"):
+    for e in some(results, block):
         src, data = speed_run(results, e.rel)
         if e.get("note"):
             src.note = f"{src.note} {e['note']}".strip()
         ref = srcs.ref(src)
-        rows += [[ref, r["task"], r["mode"], r["factor"], r["shape"], str(r["task_steps_per_decision"]),
-                  f"{r['lookahead_s']:.2f}", f"{r['return_mean']:.1f} ± {r['return_std']:.1f}",
-                  f"{r['return_iqm']:.1f}"] for r in data]
+        rows += [row(ref, r) for r in data]
+    return srcs, rows
+
+
+def lookahead(results: pathlib.Path) -> str:
+    """`benchmarks/lookahead.py`: a tree at evaluation on trained runs, one row per (run, shape),
+    files in their ``order``; each file's manifest entry names how its run was trained (``note``)."""
+    srcs, rows = noted_rows(results, "lookahead", lambda ref, r: [
+        ref, r["task"], r["mode"], r["factor"], r["shape"], str(r["task_steps_per_decision"]),
+        f"{r['lookahead_s']:.2f}", f"{r['return_mean']:.1f} ± {r['return_std']:.1f}",
+        f"{r['return_iqm']:.1f}"])
     return block_text(srcs, markdown_table(
         ["cmd", "task", "mode", "factor", "tree at evaluation (K, edge steps m, beta)",
          "task steps / decision", "look-ahead (s)", "return (mean ± std over episodes)", "IQM"], rows))
@@ -591,15 +600,10 @@ def mixing(results: pathlib.Path) -> str:
     """`benchmarks/mixing.py`: the behaviour's mixing on trained runs, one row per (run, behaviour,
     hold, feature), files in their ``order``; each file's manifest entry names how its run was
     trained (``note``)."""
-    srcs, rows = Sources(), []
-    for e in some(results, "mixing"):
-        src, data = speed_run(results, e.rel)
-        if e.get("note"):
-            src.note = f"{src.note} {e['note']}".strip()
-        ref = srcs.ref(src)
-        rows += [[ref, r["task"], r["behaviour"], str(r["hold"]), r["feature"], f"{r['peak_s']:.2f}",
-                  f"{r['rate']:.3f} [{r['rate_ci'][0]:.3f}, {r['rate_ci'][1]:.3f}]", f"{r['half_s']:.3f}",
-                  *(f"{r[f'b{d}']:.3f}" for d in (1, 2, 4))] for r in data]
+    srcs, rows = noted_rows(results, "mixing", lambda ref, r: [
+        ref, r["task"], r["behaviour"], str(r["hold"]), r["feature"], f"{r['peak_s']:.2f}",
+        f"{r['rate']:.3f} [{r['rate_ci'][0]:.3f}, {r['rate_ci'][1]:.3f}]", f"{r['half_s']:.3f}",
+        *(f"{r[f'b{d}']:.3f}" for d in (1, 2, 4))])
     return block_text(srcs, markdown_table(
         ["cmd", "task", "behaviour", "hold m", "feature", "peak (s)", "lambda per control step [95%]",
          "half-life (s)", "(gamma lambda)^(2 d m), d = 1", "d = 2", "d = 4"], rows))
