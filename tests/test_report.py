@@ -16,8 +16,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import report  # noqa: E402
 
-DOCS = [ROOT / "docs" / "benchmarks.md", ROOT / "docs" / "learning.md", ROOT / "docs" / "variance.md",
-        ROOT / "README.md"]
+DOCS = list(report.DOCS)
 
 
 def test_committed_docs_match_the_committed_data(capsys):
