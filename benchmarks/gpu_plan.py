@@ -114,14 +114,13 @@ def _ratio_jobs() -> list[tuple[str, list[str]]]:
               f"tree.update_leaf={arm['update_leaf']}", "eval.every=20", "train.checkpoint_every=20"])
             for task in ratio_study.TASKS for arm in ratio_study.arms()]
 
+
 # The paper's gradient (docs/variance.md): runs with a learned leaf score, whose parameters get the
 # policy gradient that SoftTreeMax's variance bound is about, by variant and behaviour, depths 1 to
 # 4 (widths 8, 2, 2, 2; at depth 1 the variant and the behaviour change nothing, so only C with the
 # proposal trains it), 5 seeds, every evaluated checkpoint kept for `stmax variance --at-return`.
 LEAF_SET = ["tree.leaf=learned", "eval.every=10", "train.checkpoint_every=10",
             "train.keep_checkpoints=100000"]
-
-
 # Held edges for look-ahead that spans 0.04 to 1 s (depth x edge steps x control step): C with the
 # proposal, (task, edge steps, depths).
 LEAF_HELD = (("cartpole-swingup", 4, "1,2,3,4"), ("cartpole-swingup", 16, "1,2"),

@@ -36,11 +36,10 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 from _common import FORCE_HELP, claim_out, header, table, write_json  # noqa: E402
 
-from stmax_mjx import evaluate, runtime  # noqa: E402
+from stmax_mjx import checkpoint, config, evaluate, runs, runtime  # noqa: E402
 from stmax_mjx.variance import mixing  # noqa: E402
 
 BEHAVIOURS = ("proposal", "uniform")
-FEATURES = ("leaf", "obs")
 
 
 def measure(policy: evaluate.Policy, behaviour: str, hold: int, horizon: int, states: int,
@@ -112,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     out = claim_out(args, "mixing")
     try:
         policy = evaluate.load_policy(args.run_dir, seed_index=args.seed_index)
-    except Exception as e:  # EvalError, CheckpointError, RunError: one line
+    except (evaluate.EvalError, checkpoint.CheckpointError, runs.RunError, config.ConfigError) as e:
         p.error(str(e))
     curves = measure(policy, args.behaviour, args.hold, args.horizon, args.states, args.candidates,
                      args.replicates, args.warmup, args.seed)

@@ -434,25 +434,26 @@ def _train(cfg: config.Config, out: pathlib.Path | str, *, force: bool, progress
                       stacklevel=2)
     announced = None  # (processes other than 0) the iteration of the last checkpoint gathered
 
+    def evaluates(it: int) -> bool:
+        return bool(cfg.eval.every) and (it % cfg.eval.every == 0 or it == n_iter)
+
     def after_call(it: int, records: list[dict[str, Any]], save: bool) -> None:
         """The work after the call that ended with iteration ``it``: its checkpoint (``save``),
         then its evaluation and hooks. The checkpoint comes first, so that a run stopped while
         evaluating resumes from it (and evaluates again: `MetricsLog.truncate`)."""
         nonlocal announced, last_eval
         env_steps = it * steps_per_iter
-        if save and processes > 1:  # whole host arrays, gathered by every process
-            whole = distributed.gather(ts)
+        if save:
+            # several processes: whole host arrays, gathered by every process, saved by process 0
+            whole = distributed.gather(ts) if processes > 1 else ts
             if main:
                 checkpoint.save(ckpt_dir, it, whole, {**meta, "env_steps": env_steps,
                                                       "time": prior_time + time.perf_counter() - t0},
                                 keep=cfg.train.keep_checkpoints)
-                distributed.note_checkpoint(out, it)
+                if processes > 1:
+                    distributed.note_checkpoint(out, it)
             else:
                 announced = it
-        elif save:
-            checkpoint.save(ckpt_dir, it, ts, {**meta, "env_steps": env_steps,
-                                               "time": prior_time + time.perf_counter() - t0},
-                            keep=cfg.train.keep_checkpoints)
         elapsed = prior_time + time.perf_counter() - t0
         if evaluates(it):
             returns = trainer.evaluate(ts, eval_keys(cfg, it))
@@ -467,9 +468,6 @@ def _train(cfg: config.Config, out: pathlib.Path | str, *, force: bool, progress
             for hook in hooks:
                 for r in hook(call) or ():
                     log.write(_hook_record(r, call))
-
-    def evaluates(it: int) -> bool:
-        return bool(cfg.eval.every) and (it % cfg.eval.every == 0 or it == n_iter)
 
     if resume and (evaluates(start) or hooks):  # the checkpoint's evaluation and hooks, again
         def call_records() -> list[dict[str, Any]]:
