@@ -125,24 +125,31 @@ def per_seed_at(d: pathlib.Path, axis: str | None = None, budget: float | None =
 
 def tree_at_eval_scores(out: pathlib.Path, task: str, episodes: int) -> np.ndarray | None:
     """The ppo arm's final checkpoint, every seed, planning with tree-m's shape (beta 1): the
-    mean deterministic return over ``episodes`` episodes per seed (cached in DIR)."""
+    mean deterministic return over ``episodes`` episodes per seed, cached in DIR. The cache is
+    written after every seed (``"complete": false`` until the last), so a stopped evaluation goes
+    on from the next seed; only a complete cache is returned as scores."""
     from stmax_mjx import evaluate
 
     cache = out / f"{task}-ppo+tree.json"
-    if cache.is_file():
-        return np.asarray(json.loads(cache.read_text())["per_seed"], np.float64)
+    held = json.loads(cache.read_text()) if cache.is_file() else {}
+    if held.get("complete", True) and "per_seed" in held:
+        return np.asarray(held["per_seed"], np.float64)
     d = run_dir(out, task, "ppo")
     if not (d / "summary.json").is_file() or not checkpoint.list_checkpoints(d / "checkpoints"):
         return None  # not trained, or its checkpoints not kept (a study packed without them)
     cfg = train.load_run_config(d)
     tree = [*shape_overrides(task, ARMS[task]["edge_steps"]), "tree.beta_init=1"]
-    scores = []
-    for i in range(cfg.train.num_seeds):
+    same = held.get("tree") == tree and held.get("episodes") == episodes
+    scores = list(held.get("per_seed", [])) if same else []
+    task_steps = evaluate.load_policy(d, tree=tree).model.task_steps_per_decision
+    for i in range(len(scores), cfg.train.num_seeds):
+        print(f"[study] {task} ppo+tree: seed {i + 1} of {cfg.train.num_seeds} "
+              f"({episodes} episodes)", file=sys.stderr, flush=True)
         policy = evaluate.load_policy(d, seed_index=i, tree=tree)
         scores.append(evaluate.evaluate_mjx(policy, episodes, "mean")["return_mean"])
-    task_steps = evaluate.load_policy(d, tree=tree).model.task_steps_per_decision
-    cache.write_text(json.dumps({"per_seed": scores, "tree": tree, "episodes": episodes,
-                                 "eval_task_steps_per_decision": task_steps}))
+        cache.write_text(json.dumps({"per_seed": scores, "tree": tree, "episodes": episodes,
+                                     "eval_task_steps_per_decision": task_steps,
+                                     "complete": len(scores) == cfg.train.num_seeds}))
     return np.asarray(scores, np.float64)
 
 
