@@ -115,34 +115,6 @@ def _ratio_jobs() -> list[tuple[str, list[str]]]:
             for task in ratio_study.TASKS for arm in ratio_study.arms()]
 
 
-# The paper's gradient (docs/variance.md): runs with a learned leaf score, whose parameters get the
-# policy gradient that SoftTreeMax's variance bound is about, by variant and behaviour, depths 1 to
-# 4 (widths 8, 2, 2, 2; at depth 1 the variant and the behaviour change nothing, so only C with the
-# proposal trains it), 5 seeds, every evaluated checkpoint kept for `stmax variance --at-return`.
-LEAF_SET = ["tree.leaf=learned", "eval.every=10", "train.checkpoint_every=10",
-            "train.keep_checkpoints=100000"]
-# Held edges for look-ahead that spans 0.04 to 1 s (depth x edge steps x control step): C with the
-# proposal, (task, edge steps, depths).
-LEAF_HELD = (("cartpole-swingup", 4, "1,2,3,4"), ("cartpole-swingup", 16, "1,2"),
-             ("pendulum-swingup", 16, "1,2,3"))
-
-
-def _leaf_jobs() -> list[tuple[str, list[str]]]:
-    def job(task, depths, tag, extra):
-        return [task, "--preset", "cpu", "--seeds", "5", "--steps", "327680", "--depths", depths,
-                "--branching", "8,2,2,2", "--tag", tag, "--set", *LEAF_SET, *extra]
-
-    jobs = [(f"cartpole-leaf-{variant}-{behaviour}",
-             job("cartpole-swingup", "1,2,3,4" if (variant, behaviour) == ("C", "proposal") else "2,3,4",
-                 f"leaf-{behaviour}", [f"tree.variant={variant}", f"tree.behaviour={behaviour}"]))
-            for variant in ("C", "E") for behaviour in ("proposal", "uniform")]
-    jobs += [(f"{task.split('-')[0]}-leaf-C-proposal-m{m}",
-              job(task, depths, f"leaf-m{m}", ["tree.variant=C", "tree.behaviour=proposal",
-                                               f"tree.edge_steps={m}"]))
-             for task, m, depths in LEAF_HELD]
-    return jobs
-
-
 # name -> [(job, learning.py arguments)], in priority order.
 PLANS: dict[str, list[tuple[str, list[str]]]] = {
     "estimators": undistilled([
@@ -176,7 +148,6 @@ PLANS: dict[str, list[tuple[str, list[str]]]] = {
     "compute": _study_jobs("cpu"),  # docs/learning.md, "Equal compute" (the CPU preset's configs)
     "compute-gpu": _study_jobs("gpu"),  # the same study at the GPU configs (2048 envs per seed)
     "ratio": _ratio_jobs(),  # ratio_study.py's arms (docs/algorithm.md, "The loss")
-    "leaf": _leaf_jobs(),  # runs for the leaf gradient's variance by depth (docs/variance.md)
     "smoke": [  # a few seconds on a CPU: checks the plan machinery
         ("tiny", ["pendulum-swingup", "--preset", "cpu", "--seeds", "1", "--steps", "2048",
                   "--depths", "0", "--set", "eval.every=0", "network.policy_hidden=[8]",

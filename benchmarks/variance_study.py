@@ -29,6 +29,19 @@ side by side (training runs too; ``--platform cpu``: on the CPU cores even where
 ``--deadline SECONDS`` starts no job after that many seconds and
 stops running ones at it (their JSON is then missing, and the next call redoes them). The plan and an
 estimated cost are printed first.
+
+``--design leaf`` is the study of the leaf score's gradient, the one SoftTreeMax's variance bound is
+about (`LEAF_GROUPS`; ``--groups`` picks some). A group is a tree configuration with a learned leaf
+(variant, behaviour, edge steps; beta fixed at 1 unless the group learns it) and its depths; per
+group and depth one training run of that configuration (``DIR/runs/<task>-<group>-d<depth>``, CPU
+preset, ``--seeds`` seeds, `LEAF_STEPS` env steps, an evaluation and a kept checkpoint every 10
+iterations). Measurements, each one ``stmax variance`` JSON in ``DIR/<task>/<stage>/``:
+
+* ``<group>-d<depth>`` (stages r30, r70): each run at its own checkpoints and depth;
+* ``<group>-shared`` (stages init, r30, r70): one set of parameters at every depth of the group, the
+  task config's initial parameters (init) or the group's lowest-depth run's checkpoints, so that
+  the leaf's ratios to the lowest depth are paired (same seeds and batches);
+* ``<group>-shared-beta<B>`` (stages init, r70): the same with beta fixed at each of `LEAF_BETAS`.
 """
 
 from __future__ import annotations
@@ -58,6 +71,34 @@ JOBS = [
     ("behaviour-gaussian", (2, 3), ["tree.behaviour=gaussian"]),
 ]
 STAGES = {"init": None, "r30": 0.3, "r70": 0.7}
+# The leaf design: (task, group, overrides of training and measurement, depths). At depth 1 the
+# variant and the behaviour change nothing (each candidate is one leaf, no action drawn below the
+# root): only C with the proposal measures depth 1, and the other groups' shared measurements
+# start at depth 2. Held edges (tree.edge_steps) make depth x edge steps x control step span
+# 0.04 to 0.96 s of look-ahead.
+LEAF_BASE = ["tree.leaf=learned", "tree.estimator=snis", "tree.learn_beta=false", "tree.beta_init=1.0"]
+LEAF_GROUPS = [
+    ("cartpole-swingup", "C-proposal", ["tree.variant=C", "tree.behaviour=proposal"], (1, 2, 3, 4)),
+    ("cartpole-swingup", "C-uniform", ["tree.variant=C", "tree.behaviour=uniform"], (2, 3, 4)),
+    ("cartpole-swingup", "E-proposal", ["tree.variant=E", "tree.behaviour=proposal"], (2, 3, 4)),
+    ("cartpole-swingup", "E-uniform", ["tree.variant=E", "tree.behaviour=uniform"], (2, 3, 4)),
+    ("cartpole-swingup", "C-proposal-m4", ["tree.variant=C", "tree.behaviour=proposal",
+                                           "tree.edge_steps=4"], (1, 2, 3, 4)),
+    ("cartpole-swingup", "C-proposal-m16", ["tree.variant=C", "tree.behaviour=proposal",
+                                            "tree.edge_steps=16"], (1, 2)),
+    ("pendulum-swingup", "C-proposal-m16", ["tree.variant=C", "tree.behaviour=proposal",
+                                            "tree.edge_steps=16"], (1, 2, 3)),
+    ("cartpole-swingup", "C-proposal-learned-beta", ["tree.variant=C", "tree.behaviour=proposal",
+                                                     "tree.learn_beta=true"], (1, 2, 3, 4)),
+]
+LEAF_WIDTHS = (8, 2, 2, 2)
+LEAF_STEPS = 327_680
+LEAF_BETAS = (0.001, 10.0)
+LEAF_TRAIN_SET = ["train.checkpoint_every=10", "eval.every=10", "train.keep_checkpoints=100000",
+                  "train.iterations_per_call=10"]
+# Tiny leaf design: one group at depths 1 and 2, 2 seeds, a short run (TINY_TRAIN), stages init, r30.
+TINY_LEAF_GROUPS = [("cartpole-swingup", "C-proposal", ["tree.variant=C", "tree.behaviour=proposal"],
+                     (1, 2))]
 TRAIN_SET = ["train.checkpoint_every=20", "eval.every=20", "train.keep_checkpoints=100000",
              "train.iterations_per_call=10"]
 # Tiny: one task, 2 seeds, a short run, small batches, two stages, three jobs.
@@ -96,14 +137,15 @@ def edges(depth: int, max_width: int = 0) -> int:
 
 def measure_cost(depths, overrides, seeds, batches, envs, steps, warmup) -> float:
     width = 32 if "tree.max_width=32" in overrides else 0
+    m = next((int(o.split("=")[1]) for o in overrides if o.startswith("tree.edge_steps=")), 1)
     total = PROCESS_S
     for d in depths:
-        task_steps = seeds * batches * envs * (steps * (edges(d, width) + 1) + warmup)
+        task_steps = seeds * batches * envs * (steps * (edges(d, width) * m + 1) + warmup)
         total += COMPILE_S[d] + task_steps / MEASURE_STEPS_PER_S
     return total
 
 
-def record_call(path: pathlib.Path, tiny: bool, jobs: list[Job]) -> None:
+def record_call(path: pathlib.Path, tiny: bool, jobs: list[Job], base: list[str] = BASE) -> None:
     """Append this call (its command, date and jobs) to ``study.json``'s ``calls``: a study
     resumed over several calls, or on several machines, keeps every call's command."""
     held: dict = {}
@@ -117,7 +159,7 @@ def record_call(path: pathlib.Path, tiny: bool, jobs: list[Job]) -> None:
         calls.append({k: held[k] for k in ("command", "date", "jobs") if k in held})
     calls.append({"command": " ".join(sys.argv), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                   "jobs": [j.label for j in jobs]})
-    path.write_text(json.dumps({"tiny": bool(held.get("tiny", False)) or tiny, "base": BASE,
+    path.write_text(json.dumps({"tiny": bool(held.get("tiny", False)) or tiny, "base": base,
                                 "calls": calls}, indent=1))
 
 
@@ -165,6 +207,75 @@ def plan(args: argparse.Namespace) -> list[Job]:
     return jobs
 
 
+def _branching(depth: int) -> str:
+    return f"tree.branching=[{','.join(map(str, LEAF_WIDTHS[:depth]))}]"
+
+
+def leaf_groups(args: argparse.Namespace) -> list[tuple[str, str, list[str], tuple[int, ...]]]:
+    if args.tiny:
+        return TINY_LEAF_GROUPS
+    return [g for g in LEAF_GROUPS
+            if (not args.groups or g[1] in args.groups) and (g[0] in args.tasks)]
+
+
+def plan_leaf(args: argparse.Namespace) -> list[Job]:
+    """The jobs of ``--design leaf`` (the module docstring): per group, a training run per depth,
+    then its measurements."""
+    out = pathlib.Path(args.out)
+    py = [sys.executable, "-m", "stmax_mjx.cli"]
+    stages = {"init": None, "r30": 0.3} if args.tiny else STAGES
+    seeds, batches = (2, 8) if args.tiny else (args.seeds, args.batches)
+    train_set = (TINY_TRAIN if args.tiny
+                 else [*LEAF_TRAIN_SET, f"train.total_env_steps={LEAF_STEPS}"])
+    size = [s for s in train_set if s.split("=")[0] in ("env.num_envs", "ppo.num_steps")]
+    envs, steps = (32, 16) if args.tiny else (64, 32)
+    train_steps = 20480 if args.tiny else LEAF_STEPS
+    jobs: list[Job] = []
+
+    def measure(task, stage, name, src, over, depths, needs):
+        path = out / task / stage / f"{name}.json"
+        if args.stages and stage not in args.stages:
+            return
+        argv = [*py, "variance", *src, *over, "--depths", *map(str, depths), "--batches",
+                str(batches), "--warmup", str(args.warmup), "--no-progress", "--batches-per-call",
+                str(args.batches_per_call), "--json", str(path)]
+        jobs.append(Job("measure", task, path, argv,
+                        measure_cost(depths, over, seeds, batches, envs, steps, args.warmup),
+                        needs=needs, label=f"{task} {stage} {name}"))
+
+    for task, group, over, depths in leaf_groups(args):
+        over = [*LEAF_BASE, *over, f"tree.branching=[{','.join(map(str, LEAF_WIDTHS))}]"]
+        m = next((int(o.split("=")[1]) for o in over if o.startswith("tree.edge_steps=")), 1)
+        runs = {}
+        for d in depths:
+            run = out / "runs" / f"{task}-{group}-d{d}"
+            runs[d] = run
+            if (run / "checkpoints").is_dir() and not (run / "summary.json").is_file():
+                argv = [*py, "train", "--resume", str(run), "--no-progress"]
+            else:
+                argv = [*py, "train", task, "--preset", "cpu", "--seeds", str(seeds), "--no-progress",
+                        "--set", *over, f"tree.depth={d}", _branching(d), *train_set,
+                        *(args.train_set or []), "--out", str(run)]
+            cost = TRAIN_COMPILE_S + seeds * train_steps * (edges(d) * m + 1) / TRAIN_STEPS_PER_S
+            jobs.append(Job("train", task, run / "summary.json", argv, cost,
+                            label=f"train {task} {group} d{d}"))
+        init = ["--task", task, "--preset", "cpu", "--set", f"train.num_seeds={seeds}", *size]
+        for stage, frac in stages.items():
+            if frac is not None:
+                for d in depths:
+                    measure(task, stage, f"{group}-d{d}", [str(runs[d]), "--at-return", str(frac),
+                                                           "--set"], over, (d,), runs[d])
+            low = runs[depths[0]]
+            src = init if frac is None else [str(low), "--at-return", str(frac), "--set"]
+            need = None if frac is None else low
+            measure(task, stage, f"{group}-shared", src, over, depths, need)
+            if stage in ("init", "r70") and "tree.learn_beta=true" not in over and not args.tiny:
+                for b in LEAF_BETAS:
+                    measure(task, stage, f"{group}-shared-beta{b:g}", src,
+                            [*over, f"tree.beta_init={b:g}"], depths, need)
+    return jobs
+
+
 def done(job: Job) -> bool:
     return job.out.is_file()
 
@@ -178,6 +289,12 @@ def ready(job: Job, jobs: list[Job]) -> bool:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True, help="results folder (the study resumes in it)")
+    p.add_argument("--design", choices=["value", "leaf"], default="value",
+                   help="value: the value-leaf study of the proposal's gradient (JOBS); leaf: the "
+                        "learned leaf's gradient (LEAF_GROUPS, training runs of their own)")
+    p.add_argument("--groups", nargs="+", metavar="GROUP",
+                   help="with --design leaf: only these groups "
+                        f"({', '.join(sorted({g[1] for g in LEAF_GROUPS}))})")
     p.add_argument("--tasks", nargs="+", default=list(TASKS))
     p.add_argument("--runs", nargs="+", metavar="TASK=RUN_DIR", help="reuse these training runs")
     p.add_argument("--seeds", type=int, default=5)
@@ -209,8 +326,15 @@ def main(argv: list[str] | None = None) -> int:
         task, _, run = item.partition("=")
         if task not in TASKS or not (pathlib.Path(run) / "config.yaml").is_file():
             p.error(f"--runs {item}: expected TASK=RUN_DIR with TASK in {TASKS} and a run directory")
+    if args.groups and args.design != "leaf":
+        p.error("--groups needs --design leaf")
+    bad = sorted(set(args.groups or []) - {g[1] for g in LEAF_GROUPS})
+    if bad:
+        p.error(f"--groups: no group {bad[0]!r}; groups: {', '.join(sorted({g[1] for g in LEAF_GROUPS}))}")
+    if args.design == "leaf" and (args.jobs or args.runs):
+        p.error("--jobs and --runs belong to --design value")
     out = pathlib.Path(args.out)
-    jobs = plan(args)
+    jobs = plan_leaf(args) if args.design == "leaf" else plan(args)
     todo = [j for j in jobs if not done(j)]
     total = sum(j.cost_s for j in todo)
     print(f"variance study -> {out}: {len(jobs)} jobs, {len(jobs) - len(todo)} done, {len(todo)} to do; "
@@ -222,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.dry_run:
         return 0
     out.mkdir(parents=True, exist_ok=True)
-    record_call(out / "study.json", args.tiny, jobs)
+    record_call(out / "study.json", args.tiny, jobs, LEAF_BASE if args.design == "leaf" else BASE)
     env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false",
            "PYTHONPATH": str(ROOT)}
     if args.platform == "cpu":

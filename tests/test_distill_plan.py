@@ -5,16 +5,19 @@ and its block in `benchmarks/report.py`.
    written out here: per task, the CPU preset, 5 seeds, the CPU benchmark's env steps and
    evaluation period; depth 0 once, depth 1 (K = 8) and the best depth (widths 8, 2, 2) without and
    with each distillation coefficient; run folders unique.
-2. The report block on a synthetic results folder: each cell is the value the data puts there
+2. `variance_study.py --design leaf`: its training runs and measurements against their
+   specification.
+3. The report block on a synthetic results folder: each cell is the value the data puts there
    (the last evaluation, the one nearest half the budget, depth 0's own mean as its tree-free
    return), a missing job is "not run", and no folder renders the placeholder.
-3. learning.py's table shows the final stochastic and tree-free returns beside the deterministic.
+4. learning.py's table shows the final stochastic and tree-free returns beside the deterministic.
 """
 
 from __future__ import annotations
 
 import json
 import pathlib
+import re
 import sys
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -228,30 +231,71 @@ def test_ratio_plan_runs_every_arm_of_the_ratio_study_once():
     assert len(set(folders)) == len(folders)
 
 
-def test_leaf_plan_trains_a_learned_leaf_by_variant_behaviour_and_depth():
-    """`gpu_plan.py leaf`: a learned leaf, every evaluated checkpoint kept (for `stmax variance
-    --at-return`): on cartpole-swingup C with the proposal at depths 1 to 4, and C/uniform,
-    E/proposal, E/uniform at depths 2 to 4 (at depth 1 they train as C/proposal); with held edges
-    (C, proposal) cartpole-swingup m = 4 at depths 1 to 4 and m = 16 at 1, 2, pendulum-swingup
-    m = 16 at 1 to 3 (0.04 to 0.96 s of look-ahead); widths 8, 2, 2, 2 cut to the depth, 5 seeds;
-    run folders unique."""
+BETA_JOB = re.compile(r"-shared-beta[0-9.]+$")
+
+
+def test_leaf_design_trains_and_measures_a_learned_leaf_by_variant_behaviour_and_depth():
+    """`variance_study.py --design leaf`, against its specification written out here. Training: a
+    learned leaf, every evaluated checkpoint kept (for `stmax variance --at-return`), 5 seeds,
+    327,680 env steps; on cartpole-swingup C with the proposal at depths 1 to 4 (with beta fixed at
+    1, and learned), C/uniform, E/proposal, E/uniform at depths 2 to 4 (at depth 1 they train as
+    C/proposal); held edges (C, proposal): cartpole-swingup m = 4 at depths 1 to 4, m = 16 at 1 and
+    2, pendulum-swingup m = 16 at 1 to 3 (0.04 to 0.96 s of look-ahead); widths 8, 2, 2, 2 cut to
+    the depth. Measurements: each run at its own depth at 30% and 70% of its return; per group
+    the initial parameters and the lowest depth's checkpoints at every depth of the group, and
+    (beta fixed) beta 0.001 and 10 at init and 70%; each after the run it reads."""
+    import variance_study
+
+    from stmax_mjx import config
+
+    ns = type("A", (), {"out": "/tmp/leaf-plan", "tiny": False, "seeds": 5, "batches": 32,
+                        "warmup": 200, "batches_per_call": 1, "train_set": None, "groups": None,
+                        "tasks": list(variance_study.TASKS), "stages": None})()
+    jobs = variance_study.plan_leaf(ns)
     cart = "cartpole-swingup"
-    want = {(cart, "C", "proposal", 1, 1)} | {(cart, v, b, d, 1) for v in "CE"
-                                              for b in ("proposal", "uniform") for d in (2, 3, 4)}
-    want |= {(cart, "C", "proposal", d, 4) for d in (1, 2, 3, 4)}
-    want |= {(cart, "C", "proposal", d, 16) for d in (1, 2)}
-    want |= {("pendulum-swingup", "C", "proposal", d, 16) for d in (1, 2, 3)}
-    seen, folders = set(), []
-    for job, largs in gpu_plan.PLANS["leaf"]:
-        for cfg in learning.configs(learning.parser().parse_args(largs)):
-            assert cfg.tree.leaf == "learned", job
-            assert cfg.tree.shape_branching() == (8, 2, 2, 2)[:cfg.tree.depth], job
-            assert cfg.train.num_seeds == 5 and cfg.eval.every == cfg.train.checkpoint_every, job
-            assert cfg.train.keep_checkpoints >= cfg.num_iterations // cfg.train.checkpoint_every, job
-            key = (cfg.task, cfg.tree.variant, cfg.tree.behaviour, cfg.tree.depth,
-                   cfg.tree.edge_steps)
-            assert key not in seen, job
-            seen.add(key)
-            folders.append(f"{job}/{learning.run_name(cfg)}")
+    want = {(cart, "C", "proposal", 1, 1, False)} | {
+        (cart, v, b, d, 1, False) for v in "CE" for b in ("proposal", "uniform") for d in (2, 3, 4)}
+    want |= {(cart, "C", "proposal", d, 1, True) for d in (1, 2, 3, 4)}
+    want |= {(cart, "C", "proposal", d, 4, False) for d in (1, 2, 3, 4)}
+    want |= {(cart, "C", "proposal", d, 16, False) for d in (1, 2)}
+    want |= {("pendulum-swingup", "C", "proposal", d, 16, False) for d in (1, 2, 3)}
+    seen, runs = set(), {}
+    for job in (j for j in jobs if j.kind == "train"):
+        a = job.argv
+        task, over = a[a.index("train") + 1], a[a.index("--set") + 1:a.index("--out")]
+        cfg = config.load(task, overrides=[*over, f"train.num_seeds={a[a.index('--seeds') + 1]}"],
+                          preset="cpu")
+        assert cfg.tree.leaf == "learned" and cfg.train.num_seeds == 5, job.label
+        assert cfg.tree.shape_branching() == (8, 2, 2, 2)[:cfg.tree.depth], job.label
+        assert cfg.num_iterations * cfg.batch_size == 327_680, job.label
+        assert cfg.eval.every == cfg.train.checkpoint_every == 10, job.label
+        assert cfg.train.keep_checkpoints >= cfg.num_iterations // cfg.train.checkpoint_every
+        assert cfg.tree.learn_beta or cfg.tree.beta_init == 1.0, job.label
+        key = (cfg.task, cfg.tree.variant, cfg.tree.behaviour, cfg.tree.depth,
+               cfg.tree.edge_steps, cfg.tree.learn_beta)
+        assert key not in seen, job.label
+        seen.add(key)
+        runs[pathlib.Path(a[a.index("--out") + 1])] = key
     assert seen == want
-    assert len(set(folders)) == len(folders)
+    measures = [j for j in jobs if j.kind == "measure"]
+    assert len({j.out for j in measures}) == len(measures)
+    for j in measures:
+        a = j.argv
+        depths = tuple(int(x) for x in a[a.index("--depths") + 1:a.index("--batches")])
+        stage = j.out.parent.name
+        assert "tree.leaf=learned" in a and int(a[a.index("--batches") + 1]) == 32, j.label
+        if stage == "init":
+            assert j.needs is None and "--task" in a, j.label
+        else:
+            assert j.needs in runs and str(j.needs) == a[a.index("variance") + 1], j.label
+            assert a[a.index("--at-return") + 1] == {"r30": "0.3", "r70": "0.7"}[stage], j.label
+        if "-shared" not in j.out.stem:  # a run at its own depth
+            assert depths == (runs[j.needs][3],) and stage != "init", j.label
+        if BETA_JOB.search(j.out.stem):
+            assert stage in ("init", "r70") and a[-a[::-1].index("--depths") - 2].startswith(
+                "tree.beta_init="), j.label
+    own = {(runs[j.needs], j.out.parent.name) for j in measures if "-shared" not in j.out.stem}
+    assert own == {(k, st) for k in want for st in ("r30", "r70")}
+    shared = [j for j in measures if j.out.stem.endswith("-shared")]
+    assert len(shared) == 8 * 3  # every group at init, r30, r70
+    assert len([j for j in measures if BETA_JOB.search(j.out.stem)]) == 7 * 2 * 2  # fixed-beta groups

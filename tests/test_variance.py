@@ -260,6 +260,32 @@ def test_ratio_of_scaled_gradients():
     assert variance.ratio(K, zero, idx)["normalized_variance"] is None
 
 
+def test_leaf_ratios_are_to_the_lowest_depth_with_a_leaf():
+    """The leaf group exists from depth 1: its ratios are to the lowest depth measured with it
+    (leaf gradients x 2 at depth 3 give a variance ratio 4 to depth 1, the bound's gamma^4), and
+    the proposal's stay to depth 0."""
+    K = variance.gram(gradients()[:3])
+
+    def result(depth, c_leaf, c_prop):
+        gram = {"proposal": (c_prop ** 2 * K).tolist()}
+        if depth:
+            gram["leaf"] = (c_leaf ** 2 * K).tolist()
+        return {"depth": depth, "gram": gram}
+
+    results = [result(0, 0, 1.0), result(1, 1.0, 1.0), result(3, 2.0, 3.0)]
+    variance.add_ratios(results, 0.9, 200)
+    d0, d1, d3 = results
+    assert "ratio_to_base" not in d0 and "ratio_to_base" not in d1
+    leaf = d3["ratio_to_base"]["leaf"]
+    assert leaf["base_depth"] == 1 and leaf["gamma_2d"] == pytest.approx(0.9 ** 4)
+    assert leaf["variance"] == pytest.approx(4.0) and leaf["normalized_variance"] == pytest.approx(1.0)
+    assert d3["ratio_to_depth0"]["proposal"]["variance"] == pytest.approx(9.0)
+    assert d3["gamma_2d"] == pytest.approx(0.9 ** 6)
+    one = [result(2, 1.0, 1.0)]  # one depth: nothing to divide by
+    variance.add_ratios(one, 0.9, 200)
+    assert "ratio_to_base" not in one[0] and "ratio_to_depth0" not in one[0]
+
+
 def test_table_header_states_the_source_as_text():
     """The header's source is words, not a dict's repr."""
     from stmax_mjx.variance.command import format_source, format_table

@@ -317,7 +317,7 @@ def format_normaliser(doc: dict[str, Any]) -> str:
 def format_table(doc: dict[str, Any]) -> str:
     """The stdout table of a measurement: one line per configuration and group."""
     head = (f"{'config':<10} {'group':<9} {'params':>6} {'variance [95%]':>28} {'|mean g|^2':>10} "
-            f"{'normalised var [95%]':>28} {'cosine [95%]':>28} {'nvar/d0':>8} {'gamma^2d':>8}")
+            f"{'normalised var [95%]':>28} {'cosine [95%]':>28} {'nvar/base':>9} {'gamma^2d':>8}")
     lines = [f"{doc['task']}: {doc['seeds']} seed(s) x {doc['batches']} batches of "
              f"{doc['num_envs']} envs x {doc['num_steps']} steps; source: "
              f"{format_source(doc['source'])}; normaliser: {format_normaliser(doc)}", head,
@@ -326,13 +326,15 @@ def format_table(doc: dict[str, Any]) -> str:
         for group, v in r["groups"].items():
             if group == "all" and len(r["groups"]) == 2:  # the same as the only other group
                 continue
-            rat = r.get("ratio_to_depth0", {}).get(group)
+            rat = r.get("ratio_to_depth0", {}).get(group) or r.get("ratio_to_base", {}).get(group)
             nv = (_fmt(rat["normalized_variance"]) if rat["normalized_variance"] is not None
                   else "n/a") if rat else ""
-            g2 = f"{r['gamma_2d']:.3f}" if rat else ""
+            if rat and "base_depth" in rat:  # the leaf's: to the lowest depth with a leaf
+                nv = f"{nv}/d{rat['base_depth']}"
+            g2 = f"{rat.get('gamma_2d', r['gamma_2d']):.3f}" if rat else ""
             lines.append(f"{r['name']:<10} {group:<9} {v['params']:>6} {_ci(v, 'variance'):>28} "
                          f"{_fmt(v['mean_sq_norm']):>10} {_ci(v, 'normalized_variance'):>28} "
-                         f"{_ci(v, 'cosine'):>28} {nv:>8} {g2:>8}")
+                         f"{_ci(v, 'cosine'):>28} {nv:>9} {g2:>8}")
     return "\n".join(lines)
 
 

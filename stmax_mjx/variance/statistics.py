@@ -128,16 +128,32 @@ def load_gram(result: dict[str, Any], group: str) -> np.ndarray:
 
 def add_ratios(results: list[dict[str, Any]], gamma: float, bootstrap: int) -> None:
     """Beside each configuration of depth d > 0: ratios of its figures to the depth-0 one's (same
-    seeds and batches), for the groups they share, and the paper's gamma^(2d)."""
-    base = next((r for r in results if r["depth"] == 0), None)
-    if base is None:
-        return
+    seeds and batches) for the proposal group, and the paper's gamma^(2d) (``ratio_to_depth0``,
+    ``gamma_2d``). The leaf group exists from depth 1: beside each configuration above the lowest
+    depth measured with a leaf group, its leaf figures' ratios to that depth's (``ratio_to_base``:
+    with ``base_depth`` and the bound's gamma^(2(d - base_depth)))."""
     for r in results:
         r["gamma_2d"] = gamma ** (2 * r["depth"])
-        if r is base:
+    base = next((r for r in results if r["depth"] == 0), None)
+    if base is not None:
+        for r in results:
+            if r is base:
+                continue
+            r["ratio_to_depth0"] = {}
+            for group in ("proposal",):
+                Kn, Kd = load_gram(r, group), load_gram(base, group)
+                idx = bootstrap_indices(Kn.shape[0], Kn.shape[1], bootstrap)
+                r["ratio_to_depth0"][group] = ratio(Kn, Kd, idx)
+    for group in ("leaf",):
+        have = [r for r in results if group in r.get("gram", {})]
+        if len({r["depth"] for r in have}) < 2:
             continue
-        r["ratio_to_depth0"] = {}
-        for group in ("proposal",):
-            Kn, Kd = load_gram(r, group), load_gram(base, group)
+        low = min(have, key=lambda r: r["depth"])
+        for r in have:
+            if r["depth"] == low["depth"]:
+                continue
+            Kn, Kd = load_gram(r, group), load_gram(low, group)
             idx = bootstrap_indices(Kn.shape[0], Kn.shape[1], bootstrap)
-            r["ratio_to_depth0"][group] = ratio(Kn, Kd, idx)
+            r.setdefault("ratio_to_base", {})[group] = {
+                **ratio(Kn, Kd, idx), "base_depth": low["depth"],
+                "gamma_2d": gamma ** (2 * (r["depth"] - low["depth"]))}
