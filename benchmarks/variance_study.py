@@ -244,7 +244,9 @@ def plan_leaf(args: argparse.Namespace) -> list[Job]:
                         needs=needs, label=f"{task} {stage} {name}"))
 
     for task, group, over, depths in leaf_groups(args):
-        over = [*LEAF_BASE, *over, f"tree.branching=[{','.join(map(str, LEAF_WIDTHS))}]"]
+        # the full widths with their depth (valid on any run's config; each measured depth cuts
+        # them, and a training run sets its own depth and widths after these)
+        over = [*LEAF_BASE, *over, f"tree.depth={len(LEAF_WIDTHS)}", _branching(len(LEAF_WIDTHS))]
         m = next((int(o.split("=")[1]) for o in over if o.startswith("tree.edge_steps=")), 1)
         runs = {}
         for d in depths:
