@@ -230,6 +230,8 @@ def plan_leaf(args: argparse.Namespace) -> list[Job]:
     size = [s for s in train_set if s.split("=")[0] in ("env.num_envs", "ppo.num_steps")]
     envs, steps = (32, 16) if args.tiny else (64, 32)
     train_steps = 20480 if args.tiny else LEAF_STEPS
+    needs_run = any(frac is not None and (not args.stages or stage in args.stages)
+                    for stage, frac in stages.items())  # the init stage needs no training run
     jobs: list[Job] = []
 
     def measure(task, stage, name, src, over, depths, needs):
@@ -252,6 +254,8 @@ def plan_leaf(args: argparse.Namespace) -> list[Job]:
         for d in depths:
             run = out / "runs" / f"{task}-{group}-d{d}"
             runs[d] = run
+            if not needs_run:
+                continue
             if (run / "checkpoints").is_dir() and not (run / "summary.json").is_file():
                 argv = [*py, "train", "--resume", str(run), "--no-progress"]
             else:

@@ -299,3 +299,6 @@ def test_leaf_design_trains_and_measures_a_learned_leaf_by_variant_behaviour_and
     shared = [j for j in measures if j.out.stem.endswith("-shared")]
     assert len(shared) == 8 * 3  # every group at init, r30, r70
     assert len([j for j in measures if BETA_JOB.search(j.out.stem)]) == 7 * 2 * 2  # fixed-beta groups
+    ns.stages = ["init"]  # the initial parameters alone: no training run
+    init = variance_study.plan_leaf(ns)
+    assert init and all(j.kind == "measure" and j.needs is None for j in init)
