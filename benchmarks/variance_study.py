@@ -354,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     record_call(out / "study.json", args.tiny, jobs, LEAF_BASE if args.design == "leaf" else BASE)
     env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false",
-           "PYTHONPATH": str(ROOT)}
+           "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
     if args.platform == "cpu":
         env["JAX_PLATFORMS"] = "cpu"
     if args.compile_cache:
