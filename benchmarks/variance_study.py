@@ -163,6 +163,15 @@ def record_call(path: pathlib.Path, tiny: bool, jobs: list[Job], base: list[str]
                                 "calls": calls}, indent=1))
 
 
+def _variance_argv(args: argparse.Namespace, source: list[str], depths, batches: int,
+                   path: pathlib.Path) -> list[str]:
+    """``stmax variance SOURCE...`` for one measurement (SOURCE: a run or ``--task``, then its
+    ``--set`` overrides), writing its JSON to PATH."""
+    return [sys.executable, "-m", "stmax_mjx.cli", "variance", *source, "--depths",
+            *map(str, depths), "--batches", str(batches), "--warmup", str(args.warmup),
+            "--no-progress", "--batches-per-call", str(args.batches_per_call), "--json", str(path)]
+
+
 def plan(args: argparse.Namespace) -> list[Job]:
     out = pathlib.Path(args.out)
     py = [sys.executable, "-m", "stmax_mjx.cli"]
@@ -198,9 +207,7 @@ def plan(args: argparse.Namespace) -> list[Job]:
                 path = out / task / stage / f"{name}.json"
                 src = (["--task", task, "--preset", "cpu", "--set", f"train.num_seeds={seeds}", *size]
                        if frac is None else [str(run), "--at-return", str(frac), "--set"])
-                argv = [*py, "variance", *src, *BASE, *overrides, "--depths", *map(str, depths),
-                        "--batches", str(batches), "--warmup", str(args.warmup), "--no-progress",
-                        "--batches-per-call", str(args.batches_per_call), "--json", str(path)]
+                argv = _variance_argv(args, [*src, *BASE, *overrides], depths, batches, path)
                 cost = measure_cost(depths, overrides, seeds, batches, envs, steps, args.warmup)
                 jobs.append(Job("measure", task, path, argv, cost,
                                 needs=None if frac is None else run, label=f"{task} {stage} {name}"))
@@ -238,9 +245,7 @@ def plan_leaf(args: argparse.Namespace) -> list[Job]:
         path = out / task / stage / f"{name}.json"
         if args.stages and stage not in args.stages:
             return
-        argv = [*py, "variance", *src, *over, "--depths", *map(str, depths), "--batches",
-                str(batches), "--warmup", str(args.warmup), "--no-progress", "--batches-per-call",
-                str(args.batches_per_call), "--json", str(path)]
+        argv = _variance_argv(args, [*src, *over], depths, batches, path)
         jobs.append(Job("measure", task, path, argv,
                         measure_cost(depths, over, seeds, batches, envs, steps, args.warmup),
                         needs=needs, label=f"{task} {stage} {name}"))
