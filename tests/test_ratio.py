@@ -3,6 +3,8 @@ update (``tree.update_leaf``), against hand computations in NumPy."""
 
 from __future__ import annotations
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -186,3 +188,10 @@ def test_ratio_study_plan_resolves_every_arm(capsys):
         seen.add((cfg.task, cfg.tree.estimator, cfg.ppo.ratio_clip, cfg.tree.update_leaf))
     assert len(seen) == 12
     assert len(ratio_study.commands("/tmp/study", all_arms=True)) == 16
+    # the budgets: the committed CPU learning benchmark's depth-2 runs of each task
+    bench = pathlib.Path(__file__).resolve().parents[1] / "benchmarks/results/cpu/learning-cpu-2026-12-15"
+    for c in cmds:
+        cfg = config.load(c[2], overrides=c[c.index("--set") + 1:], preset="cpu")
+        ref = json.loads((bench / f"{cfg.task}-depth2" / "summary.json").read_text())
+        assert cfg.num_iterations * cfg.batch_size == ref["env_steps_per_seed"], c
+        assert cfg.train.checkpoint_every == cfg.eval.every and ref["iterations"] % cfg.eval.every == 0

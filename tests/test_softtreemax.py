@@ -266,10 +266,11 @@ def test_correction_term_is_zero_at_the_acting_parameters():
     logp = jax.jit(_log_prob_fn(ppo))(ts.params, mb)
     # Equal to float32 rounding: acting evaluates the proposal on K broadcast copies of each
     # observation and the leaf score on (E, L, D) leaves, the loss on (B, D) and (B, L, D), and XLA
-    # need not round those batch shapes alike (measured: 1.2e-7 with XLA:CPU's default
-    # optimisation, 4.8e-7 with the suite's unoptimised build, tests/conftest.py; log-probabilities
-    # near -1, where one float32 ulp is 1.2e-7). A wrong correction term is off by far more.
-    np.testing.assert_allclose(logp, mb["log_prob"], rtol=0, atol=1e-6)
+    # need not round those batch shapes alike, and how they round depends on the CPU's vector
+    # instructions (measured: 1.2e-7 with XLA:CPU's default optimisation and 4.8e-7 with the suite's
+    # unoptimised build, tests/conftest.py, on an Intel Xeon; 1.2e-6 on an AMD EPYC: 10 float32
+    # ulps of a log-probability of -1.92). A wrong correction term is off by far more (order 1).
+    np.testing.assert_allclose(logp, mb["log_prob"], rtol=0, atol=5e-6)
     _, metrics = jax.jit(ppo.loss)(ts.params, mb)
     assert abs(float(metrics["approx_kl"])) < 1e-10
     assert float(metrics["clip_frac"]) == 0.0
