@@ -20,8 +20,10 @@ parent, which starts no JAX here, whose child re-runs this command); with
 no cleanup) right after its N-th gather of the state for a checkpoint (`distributed.gather`): a
 process that dies mid-run (tests only).
 
-Process 1 is given the run directories under ``OUT_DIR/p1-never/`` (it must write nothing: the test
-checks that folder never exists). Each process writes ``OUT_DIR/<mode>-<pid>.json``: the summaries.
+Every process writes its compiled programs to the persistent compilation cache
+(`cache_from_every_process`). Process 1 is given the run directories under ``OUT_DIR/p1-never/``
+(it must write nothing: the test checks that folder never exists). Each process writes
+``OUT_DIR/<mode>-<pid>.json``: the summaries.
 """
 
 from __future__ import annotations
@@ -38,6 +40,30 @@ REF = [*DEPTH0, "train.devices=4"]
 SHORT = [*NO_EVAL, "train.devices=4"]
 
 
+def cache_from_every_process() -> None:
+    """Let every process write persistent-cache entries (JAX writes them from process 0 only).
+
+    Process 1's programs have cache keys of their own, so without this it compiles all of them
+    again in every multi-process test; with it, the later tests load them. Tests only: on a shared
+    filesystem the library keeps JAX's rule."""
+    from jax._src import compiler
+    from jax._src import distributed as jax_distributed
+
+    write = getattr(compiler, "_cache_write", None)
+    if write is None:  # another JAX: process 1 compiles again, as it would without this
+        return
+
+    def write_as_process_0(*args, **kwargs):
+        pid = jax_distributed.global_state.process_id
+        jax_distributed.global_state.process_id = 0
+        try:
+            return write(*args, **kwargs)
+        finally:
+            jax_distributed.global_state.process_id = pid
+
+    compiler._cache_write = write_as_process_0
+
+
 def main(argv: list[str]) -> None:
     mode, out = argv[0], pathlib.Path(argv[1])
     if mode == "cli" and not os.environ.get("STMAX_SUPERVISED"):  # the parent: no JAX
@@ -47,6 +73,7 @@ def main(argv: list[str]) -> None:
     flags = _FLAGS4 if mode not in ("mp", "cli") else _FLAGS4.replace("device_count=4",
                                                                        "device_count=2")
     start_jax(flags)
+    cache_from_every_process()
     import jax
 
     from stmax_mjx import config, distributed
