@@ -145,6 +145,7 @@ def report(out: pathlib.Path, tasks: tuple[str, ...], all_arms: bool, reps: int)
     from compute_study import improvement, interval, per_seed_at
 
     doc: dict = {"evaluation": "deterministic (mode mean), final evaluation, per seed", "tasks": {}}
+    devices: set[str] = set()
     for task in tasks:
         rows = []
         scores = {}
@@ -157,10 +158,11 @@ def report(out: pathlib.Path, tasks: tuple[str, ...], all_arms: bool, reps: int)
                 continue
             c = learning.curve(d)
             scores[arm_name(arm)] = s
+            summary = json.loads((d / "summary.json").read_text()) if (d / "summary.json").is_file() else {}
+            devices.add(str(summary.get("device", "cpu")))
             rows.append({"arm": arm_name(arm), **arm, "seeds": len(s), "env_steps": c["env_steps"][-1],
                          "task_steps": c["task_steps"][-1], "seconds": c["time"][-1],
-                         "complete": json.loads((d / "summary.json").read_text()).get("complete", False)
-                         if (d / "summary.json").is_file() else False,
+                         "complete": bool(summary.get("complete")),
                          "per_seed": s.tolist(), "iqm": interval({"a": s}, reps)["a"]})
         for row in rows:
             base = arm_name({"estimator": row["estimator"], "ratio_clip": DEFAULTS[0],
@@ -173,6 +175,7 @@ def report(out: pathlib.Path, tasks: tuple[str, ...], all_arms: bool, reps: int)
                                   "separated": bool(iq["arm"][1] > iq["base"][2]
                                                     or iq["arm"][2] < iq["base"][1])}
         doc["tasks"][task] = rows
+    doc["trained_on"] = sorted(devices)
     return doc
 
 
@@ -220,7 +223,9 @@ def main(argv: list[str] | None = None) -> int:
         out = pathlib.Path(args.out)
         if not out.is_dir():
             p.error(f"--out {out} does not exist")
-        doc = report(out, tuple(args.tasks), args.all, args.reps)
+        from _common import header
+
+        doc = {**header(argv), **report(out, tuple(args.tasks), args.all, args.reps)}
         (out / "ratio.json").write_text(json.dumps(doc, indent=2))
         print(format_report(doc))
         return 0

@@ -195,3 +195,48 @@ def test_ratio_study_plan_resolves_every_arm(capsys):
         ref = json.loads((bench / f"{cfg.task}-depth2" / "summary.json").read_text())
         assert cfg.num_iterations * cfg.batch_size == ref["env_steps_per_seed"], c
         assert cfg.train.checkpoint_every == cfg.eval.every and ref["iterations"] % cfg.eval.every == 0
+
+
+def test_ratio_study_report_against_hand_worked_iqm_and_improvement(tmp_path):
+    """`ratio_study.py --report` on synthetic run folders: per arm the IQM of the final per-seed
+    returns (5 seeds: the mean of the middle 3) and P(arm > defaults' arm of its estimator) (the
+    share of seed pairs where the arm is higher, ties half), worked out by hand; a run cut before
+    its end is marked partial; an arm's interval that excludes the defaults' is "separated"."""
+    import pathlib
+    import sys
+
+    import yaml
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+    import ratio_study
+
+    finals = {("parts", "current"): [10.0, 50.0, 20.0, 40.0, 30.0],   # IQM 30
+              ("joint", "current"): [60.0, 70.0, 80.0, 90.0, 1000.0],   # IQM 80, above every seed
+              ("parts", "acting"): [5.0, 15.0, 25.0, 35.0, 45.0]}       # IQM 25
+    for (clip, leaf), final in finals.items():
+        arm = {"estimator": "exact", "ratio_clip": clip, "update_leaf": leaf}
+        d = ratio_study.run_dir(tmp_path, "pendulum-swingup", arm)
+        d.mkdir(parents=True)
+        (d / "config.yaml").write_text(yaml.safe_dump({
+            "task": "pendulum-swingup", "tree": {"depth": 2, "branching": [8, 2], "estimator": "exact"},
+            "ppo": {"ratio_clip": clip}, "train": {"num_seeds": 5}}))
+        rows = [{"kind": "eval", "mode": "mean", "env_steps": s, "time": 1.0,
+                 "per_seed_mean": [0.0] * 5 if s == 1000 else final} for s in (1000, 2000)]
+        (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        if leaf == "current":
+            (d / "summary.json").write_text(json.dumps({"complete": True, "device": "cpu"}))
+    doc = ratio_study.report(tmp_path, ("pendulum-swingup",), False, reps=200)
+    rows = {(r["ratio_clip"], r["update_leaf"]): r for r in doc["tasks"]["pendulum-swingup"]}
+    assert set(rows) == set(finals)
+    assert rows["parts", "current"]["iqm"][0] == pytest.approx(30.0)
+    assert rows["joint", "current"]["iqm"][0] == pytest.approx(80.0)
+    assert rows["parts", "acting"]["iqm"][0] == pytest.approx(25.0)
+    assert "vs_defaults" not in rows["parts", "current"]
+    joint = rows["joint", "current"]["vs_defaults"]
+    assert joint["p_improvement"][0] == pytest.approx(1.0) and joint["separated"]
+    # 5, 15, 25, 35, 45 against 10 ... 50: above 0, 1, 2, 3 and 4 of the 5 defaults' seeds
+    acting = rows["parts", "acting"]["vs_defaults"]
+    assert acting["p_improvement"][0] == pytest.approx(10 / 25) and not acting["separated"]
+    assert not rows["parts", "acting"]["complete"] and rows["joint", "current"]["complete"]
+    assert rows["joint", "current"]["env_steps"] == 2000
+    assert "P(arm > parts, current)" in ratio_study.format_report(doc)
