@@ -7,8 +7,8 @@ leaves in the update (``tree.update_leaf``), by estimator, at depth 2 (docs/algo
 
 Each arm is one ``stmax train TASK --preset cpu --seeds 5`` run of the task's config at depth 2 with
 ``tree.estimator``, ``ppo.ratio_clip`` and ``tree.update_leaf`` set, into ``DIR/<task>-<arm>/``, for
-`STEPS` env steps per seed (the CPU learning benchmark's budgets; ``--steps N`` sets one for every
-task), evaluated every `EVAL_EVERY` iterations. The arms are estimator exact x ratio_clip {parts,
+`STEPS` env steps per seed (``--steps N`` sets one for every task), evaluated every `EVAL_EVERY`
+iterations. The arms are estimator exact x ratio_clip {parts,
 joint} x update_leaf {current, acting}, and estimator snis x update_leaf {current, acting}: snis has
 one log-probability part, so its ``joint`` arm would train bit for bit like ``parts`` and is left
 out (``--all`` prints it too). The commands are independent: run them in any order, on any machine.
@@ -16,8 +16,10 @@ out (``--all`` prints it too). The commands are independent: run them in any ord
 ``--run`` trains the plan's runs, ``--parallel N`` side by side (each a ``stmax train`` process; its
 output in ``DIR/logs/``): a complete run is kept, a run cut after a checkpoint resumes from it, a run
 directory with nothing measured yet is trained again, and anything else stops the study with the
-directory named. ``--report`` compares, per task and estimator, every arm's final deterministic
-evaluation return (per seed: the mean over the evaluation's episodes) with the defaults' arm
+directory named; a run evaluated at the budget counts as done, whatever its own budget (nothing
+before a budget's end depends on it: the learning rate and coefficients are constant).
+``--report`` compares, per task and estimator, every arm's deterministic evaluation return at the
+budget (per seed: the mean over the evaluation's episodes) with the defaults' arm
 (``parts``, ``current``): IQM with its 95% stratified-bootstrap interval and the probability of
 improvement, both from `rliable`. Every arm has the same tree, so equal env steps are equal task
 steps.
@@ -40,9 +42,10 @@ TASKS = ("cartpole-swingup", "pendulum-swingup")
 ESTIMATORS = ("exact", "snis")
 RATIO_CLIPS = ("parts", "joint")
 UPDATE_LEAVES = ("current", "acting")
-# env steps per seed and the evaluation period (iterations of 2048 env steps): the CPU learning
-# benchmark's budgets of these tasks at depth 2 (docs/benchmarks.md)
-STEPS = {"cartpole-swingup": 163_840, "pendulum-swingup": 614_400}
+# env steps per seed and the evaluation period (iterations of 2048 env steps): cartpole's CPU
+# learning budget at depth 2 (docs/learning.md), and pendulum's at 120 iterations, where its CPU
+# learning run at depth 2 is still climbing (368.6 of the 627.9 it reaches at 573,440)
+STEPS = {"cartpole-swingup": 163_840, "pendulum-swingup": 245_760}
 EVAL_EVERY = {"cartpole-swingup": 10, "pendulum-swingup": 30}
 DEFAULTS = ("parts", "current")  # config.py's ppo.ratio_clip and tree.update_leaf
 
@@ -82,14 +85,23 @@ def run_dir(out: str | pathlib.Path, task: str, arm: dict[str, str]) -> pathlib.
     return pathlib.Path(str(out).rstrip("/")) / f"{task}-{arm_name(arm)}"
 
 
-def _state(d: pathlib.Path) -> str:
-    """``done`` (complete), ``resume`` (cut after a checkpoint), ``train`` (nothing measured yet)."""
+def budget(cmd: list[str]) -> int:
+    """The env steps per seed that a plan command trains for."""
+    return int(next(a for a in cmd if a.startswith("train.total_env_steps=")).split("=")[1])
+
+
+def _state(d: pathlib.Path, steps: int) -> str:
+    """``done`` (complete, or evaluated at ``steps`` env steps or later: a run of a longer budget
+    holds the study's run, the iterations before a budget's end not depending on it),
+    ``resume`` (cut after a checkpoint), ``train`` (nothing measured yet)."""
     import learning
 
     from stmax_mjx import checkpoint
 
     summary = d / "summary.json"
     if summary.is_file() and json.loads(summary.read_text()).get("complete"):
+        return "done"
+    if (d / "config.yaml").is_file() and max(learning.curve(d)["env_steps"], default=0) >= steps:
         return "done"
     if checkpoint.list_checkpoints(d / "checkpoints"):
         return "resume"
@@ -103,9 +115,9 @@ def run(cmds: list[list[str]], parallel: int) -> int:
     todo = []
     for c in cmds:
         d = pathlib.Path(c[c.index("--out") + 1])
-        state = _state(d)
+        state = _state(d, budget(c))
         if state == "done":
-            print(f"[ratio] kept (complete): {d}", flush=True)
+            print(f"[ratio] kept (evaluated at its budget): {d}", flush=True)
             continue
         py = [sys.executable, "-m", "stmax_mjx.cli"]
         argv = ([*py, "train", "--resume", str(d), "--no-progress"] if state == "resume"
@@ -138,13 +150,15 @@ def run(cmds: list[list[str]], parallel: int) -> int:
     return failed
 
 
-def report(out: pathlib.Path, tasks: tuple[str, ...], all_arms: bool, reps: int) -> dict:
-    """Per task: every arm's final deterministic return per seed, its IQM [95% CI], and against the
+def report(out: pathlib.Path, tasks: tuple[str, ...], all_arms: bool, reps: int,
+           steps: int | None = None) -> dict:
+    """Per task: every arm's deterministic return per seed at the budget (``steps``, else `STEPS`:
+    its last evaluation at or before it, where it got that far), its IQM [95% CI], and against the
     defaults' arm of its estimator the probability of improvement [95% CI] (rliable)."""
     import learning
     from compute_study import improvement, interval, per_seed_at
 
-    doc: dict = {"evaluation": "deterministic (mode mean), final evaluation, per seed", "tasks": {}}
+    doc: dict = {"evaluation": "deterministic (mode mean), at the budget, per seed", "tasks": {}}
     devices: set[str] = set()
     for task in tasks:
         rows = []
@@ -153,15 +167,18 @@ def report(out: pathlib.Path, tasks: tuple[str, ...], all_arms: bool, reps: int)
             d = run_dir(out, task, arm)
             if not (d / "config.yaml").is_file():
                 continue
-            s = per_seed_at(d)
+            at = steps or STEPS.get(task)
+            s = per_seed_at(d) if at is None else per_seed_at(d, "env_steps", at)
             if s is None:
                 continue
             c = learning.curve(d)
+            i = max(j for j, x in enumerate(c["env_steps"]) if at is None or x <= at)
             scores[arm_name(arm)] = s
             summary = json.loads((d / "summary.json").read_text()) if (d / "summary.json").is_file() else {}
             devices.add(str(summary.get("device", "cpu")))
-            rows.append({"arm": arm_name(arm), **arm, "seeds": len(s), "env_steps": c["env_steps"][-1],
-                         "task_steps": c["task_steps"][-1], "seconds": c["time"][-1],
+            rows.append({"arm": arm_name(arm), **arm, "seeds": len(s), "env_steps": c["env_steps"][i],
+                         "task_steps": c["task_steps"][i], "seconds": c["time"][i],
+                         "trained_env_steps": c["env_steps"][-1],
                          "complete": bool(summary.get("complete")),
                          "per_seed": s.tolist(), "iqm": interval({"a": s}, reps)["a"]})
         for row in rows:
@@ -182,7 +199,7 @@ def report(out: pathlib.Path, tasks: tuple[str, ...], all_arms: bool, reps: int)
 def format_report(doc: dict) -> str:
     lines = []
     for task, rows in doc["tasks"].items():
-        lines += [f"### {task} (deterministic evaluation, final)", "",
+        lines += [f"### {task} (deterministic evaluation at the budget)", "",
                   "| estimator | ratio_clip | update_leaf | seeds | env steps | IQM [95% CI] | "
                   "P(arm > parts, current) [95% CI] |", "|---|---|---|---|---|---|---|"]
         for r in rows:
@@ -191,7 +208,7 @@ def format_report(doc: dict) -> str:
                 f"{v['p_improvement'][0]:.2f} [{v['p_improvement'][1]:.2f}, {v['p_improvement'][2]:.2f}]"
                 + ("" if v["separated"] else "; not separated"))
             lines.append(f"| {r['estimator']} | {r['ratio_clip']} | {r['update_leaf']} | {r['seeds']} | "
-                         f"{r['env_steps']:.3g}{'' if r['complete'] else ' (partial)'} | "
+                         f"{r['env_steps']:.3g} | "
                          f"{iq[0]:.1f} [{iq[1]:.1f}, {iq[2]:.1f}] | {vs} |")
         lines.append("")
     return "\n".join(lines)
@@ -225,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--out {out} does not exist")
         from _common import header
 
-        doc = {**header(argv), **report(out, tuple(args.tasks), args.all, args.reps)}
+        doc = {**header(argv), **report(out, tuple(args.tasks), args.all, args.reps, args.steps)}
         (out / "ratio.json").write_text(json.dumps(doc, indent=2))
         print(format_report(doc))
         return 0

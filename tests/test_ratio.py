@@ -188,20 +188,26 @@ def test_ratio_study_plan_resolves_every_arm(capsys):
         seen.add((cfg.task, cfg.tree.estimator, cfg.ppo.ratio_clip, cfg.tree.update_leaf))
     assert len(seen) == 12
     assert len(ratio_study.commands("/tmp/study", all_arms=True)) == 16
-    # the budgets: the committed CPU learning benchmark's depth-2 runs of each task
+    # the budgets: whole iterations, evaluated at their end, and evaluation points of the committed
+    # CPU learning runs at depth 2 (cartpole-swingup's end, 163,840; pendulum-swingup's 120th
+    # iteration, 245,760), so that the study's defaults' arms can be read beside those runs
     bench = pathlib.Path(__file__).resolve().parents[1] / "benchmarks/results/cpu/learning-cpu-2026-12-15"
+    want = {"cartpole-swingup": 163_840, "pendulum-swingup": 245_760}
     for c in cmds:
         cfg = config.load(c[2], overrides=c[c.index("--set") + 1:], preset="cpu")
-        ref = json.loads((bench / f"{cfg.task}-depth2" / "summary.json").read_text())
-        assert cfg.num_iterations * cfg.batch_size == ref["env_steps_per_seed"], c
-        assert cfg.train.checkpoint_every == cfg.eval.every and ref["iterations"] % cfg.eval.every == 0
+        n = cfg.num_iterations * cfg.batch_size
+        assert n == cfg.train.total_env_steps == want[cfg.task], c
+        assert cfg.num_iterations % cfg.eval.every == 0 and cfg.train.checkpoint_every == cfg.eval.every
+        rows = (json.loads(line) for line in (bench / f"{cfg.task}-depth2" / "metrics.jsonl").open())
+        assert n in {r["env_steps"] for r in rows if r["kind"] == "eval"}, c
 
 
 def test_ratio_study_report_against_hand_worked_iqm_and_improvement(tmp_path):
-    """`ratio_study.py --report` on synthetic run folders: per arm the IQM of the final per-seed
-    returns (5 seeds: the mean of the middle 3) and P(arm > defaults' arm of its estimator) (the
-    share of seed pairs where the arm is higher, ties half), worked out by hand; a run cut before
-    its end is marked partial; an arm's interval that excludes the defaults' is "separated"."""
+    """`ratio_study.py --report` on synthetic run folders: per arm the IQM of the per-seed returns
+    at the budget (its last evaluation within it; 5 seeds: the mean of the middle 3) and P(arm >
+    defaults' arm of its estimator) (the share of seed pairs where the arm is higher, ties half),
+    worked out by hand; a run cut before its end is not "complete"; an arm's interval that
+    excludes the defaults' is "separated"."""
     import pathlib
     import sys
 
@@ -221,11 +227,13 @@ def test_ratio_study_report_against_hand_worked_iqm_and_improvement(tmp_path):
             "task": "pendulum-swingup", "tree": {"depth": 2, "branching": [8, 2], "estimator": "exact"},
             "ppo": {"ratio_clip": clip}, "train": {"num_seeds": 5}}))
         rows = [{"kind": "eval", "mode": "mean", "env_steps": s, "time": 1.0,
-                 "per_seed_mean": [0.0] * 5 if s == 1000 else final} for s in (1000, 2000)]
+                 "per_seed_mean": final if s == 2000 else [-1e6] * 5} for s in (1000, 2000, 3000)]
         (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
         if leaf == "current":
             (d / "summary.json").write_text(json.dumps({"complete": True, "device": "cpu"}))
-    doc = ratio_study.report(tmp_path, ("pendulum-swingup",), False, reps=200)
+    assert ratio_study.report(tmp_path, ("pendulum-swingup",), False, reps=50)["tasks"] == {
+        "pendulum-swingup": []}  # none has reached the study's budget
+    doc = ratio_study.report(tmp_path, ("pendulum-swingup",), False, reps=200, steps=2500)
     rows = {(r["ratio_clip"], r["update_leaf"]): r for r in doc["tasks"]["pendulum-swingup"]}
     assert set(rows) == set(finals)
     assert rows["parts", "current"]["iqm"][0] == pytest.approx(30.0)
@@ -238,5 +246,6 @@ def test_ratio_study_report_against_hand_worked_iqm_and_improvement(tmp_path):
     acting = rows["parts", "acting"]["vs_defaults"]
     assert acting["p_improvement"][0] == pytest.approx(10 / 25) and not acting["separated"]
     assert not rows["parts", "acting"]["complete"] and rows["joint", "current"]["complete"]
-    assert rows["joint", "current"]["env_steps"] == 2000
+    assert rows["joint", "current"]["env_steps"] == 2000  # the last evaluation within the budget
+    assert rows["joint", "current"]["trained_env_steps"] == 3000
     assert "P(arm > parts, current)" in ratio_study.format_report(doc)
