@@ -762,6 +762,39 @@ def compute_study(results: pathlib.Path) -> str:
     return block_text(srcs, *tables)
 
 
+def ratio_study(results: pathlib.Path) -> str:
+    """`benchmarks/ratio_study.py --report`: per task, every arm's final deterministic return, IQM
+    over seeds with its 95% interval, and P(arm > the defaults' arm of its estimator) with its
+    interval, "not separated" where the two IQM intervals overlap."""
+    srcs, tables = Sources(), []
+    for e in some(results, "ratio"):
+        data = read_json(results / e.rel)
+        try:
+            trained = [c for c in data["trained_on"] if c != "cpu"]
+            src = Source(data["command"], ", ".join(trained) or data["device"], data["jax"],
+                         data["date"], "" if trained else data.get("host", ""), e.get("note", ""))
+            by_task = data["tasks"]
+        except KeyError as err:
+            raise ReportError(f"{results / e.rel}: no {err}") from None
+        ref = srcs.ref(src)
+        for task, rows in by_task.items():
+            body = []
+            for r in rows:
+                v = r.get("vs_defaults")
+                vs = "(defaults)" if v is None else (
+                    "{:.2f} [{:.2f}, {:.2f}]".format(*v["p_improvement"])
+                    + ("" if v["separated"] else "; not separated"))
+                body.append([ref, r["estimator"], r["ratio_clip"], r["update_leaf"], str(r["seeds"]),
+                             steps(r["env_steps"]),
+                             _iqm(r["iqm"]), vs])
+            tables.append([f"{task}, deterministic evaluation at the budget (depth 2, "
+                           "K = 8x2)", "",
+                           *markdown_table(["cmd", "estimator", "ppo.ratio_clip", "tree.update_leaf",
+                                            "seeds", "env steps", "IQM [95% CI]",
+                                            "P(arm > parts, current) [95% CI]"], body)])
+    return block_text(srcs, *tables)
+
+
 def headline(results: pathlib.Path) -> str:
     """The README's results: per task of the equal-compute study (`compute_study`), the final
     deterministic return's IQM [95% CI] over seeds of PPO, the tree trained with one control step
@@ -956,6 +989,7 @@ BLOCKS: dict[str, Callable[[pathlib.Path], str]] = {
     "lookahead": lookahead,
     "mixing": mixing,
     "compute-study": compute_study,
+    "ratio": ratio_study,
     "learning-gpu-depth0": learning_gpu_depth0,
     "learning-gpu-depth": learning_gpu_depth,
     "learning-cpu-depth": learning_cpu_depth,

@@ -91,6 +91,31 @@ def test_speed_table_renders_a_synthetic_run_and_skips_superseded_rows(tmp_path)
     assert lines[1] == "2. `python f`: NVIDIA X, JAX 9.9, 2026-02-03 04:05 UTC."
 
 
+def test_ratio_table_renders_a_synthetic_report(tmp_path):
+    """The ``ratio`` block (`benchmarks/ratio_study.py --report`'s JSON): per task an arm a row, its
+    IQM and interval, P(arm > the defaults' arm) with "not separated" where it is, the defaults'
+    arm marked; the command with its card, host and the manifest's note."""
+    head = {"device": "cpu", "host": "2-core Test CPU", "jax": "9.9", "date": "2026-02-03T04:05:06+00:00",
+            "command": "python r", "trained_on": ["cpu"]}
+    arm = {"estimator": "exact", "update_leaf": "current", "seeds": 5, "env_steps": 163840, "complete": True}
+    rows = [{**arm, "ratio_clip": "parts", "iqm": [30.0, 20.04, 40.06]},
+            {**arm, "ratio_clip": "joint", "iqm": [80.0, 65.0, 95.0],
+             "vs_defaults": {"p_improvement": [1.0, 1.0, 1.0], "separated": True}},
+            {**arm, "ratio_clip": "joint", "update_leaf": "acting", "iqm": [25.0, 15.0, 35.0],
+             "vs_defaults": {"p_improvement": [0.4, 0.125, 0.75], "separated": False}}]
+    cpu = tmp_path / "cpu"
+    cpu.mkdir()
+    (cpu / "ratio.json").write_text(json.dumps({**head, "tasks": {"cartpole-swingup": rows}}))
+    (cpu / "manifest.json").write_text(json.dumps({"runs": {
+        "ratio.json": {"render": [{"block": "ratio", "note": "Trained here."}]}}}))
+    lines = report.ratio_study(tmp_path).splitlines()
+    assert lines[0] == "1. `python r`: CPU, 2-core Test CPU, JAX 9.9, 2026-02-03 04:05 UTC. Trained here."
+    assert "| 1 | exact | parts | current | 5 | 164k | 30.0 [20.0, 40.1] | (defaults) |" in lines
+    assert "| 1 | exact | joint | current | 5 | 164k | 80.0 [65.0, 95.0] | 1.00 [1.00, 1.00] |" in lines
+    assert ("| 1 | exact | joint | acting | 5 | 164k | 25.0 [15.0, 35.0] | 0.40 [0.12, 0.75]; "
+            "not separated |") in lines
+
+
 def _copy(tmp_path: pathlib.Path) -> tuple[pathlib.Path, list[pathlib.Path]]:
     results = tmp_path / "results"
     shutil.copytree(report.RESULTS, results)
