@@ -234,9 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.steps is not None and args.steps < 1:
         p.error(f"--steps: must be >= 1, got {args.steps}")
     cmds = commands(args.out, args.seeds, args.branching, tuple(args.tasks), args.all, args.steps)
+    sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks")]  # learning, compute_study, stmax_mjx
     if args.report:
-        sys.path.insert(0, str(ROOT / "benchmarks"))
-        sys.path.insert(0, str(ROOT))
         out = pathlib.Path(args.out)
         if not out.is_dir():
             p.error(f"--out {out} does not exist")
@@ -247,8 +246,6 @@ def main(argv: list[str] | None = None) -> int:
         print(format_report(doc))
         return 0
     if args.run:
-        sys.path.insert(0, str(ROOT / "benchmarks"))
-        sys.path.insert(0, str(ROOT))
         failed = run(cmds, args.parallel)
         print(f"[ratio] {len(cmds) - failed} of {len(cmds)} runs complete" if not failed
               else f"[ratio] {failed} runs FAILED (logs in {args.out}/logs)")
