@@ -763,9 +763,9 @@ def compute_study(results: pathlib.Path) -> str:
 
 
 def ratio_study(results: pathlib.Path) -> str:
-    """`benchmarks/ratio_study.py --report`: per task, every arm's final deterministic return, IQM
-    over seeds with its 95% interval, and P(arm > the defaults' arm of its estimator) with its
-    interval, "not separated" where the two IQM intervals overlap."""
+    """`benchmarks/ratio_study.py --report`: per task, every arm's deterministic return at the
+    study's budget, IQM over seeds with its 95% interval, and P(arm > the defaults' arm of its
+    estimator) with its interval, "not separated" where the two IQM intervals overlap."""
     srcs, tables = Sources(), []
     for e in some(results, "ratio"):
         data = read_json(results / e.rel)
@@ -785,8 +785,7 @@ def ratio_study(results: pathlib.Path) -> str:
                     "{:.2f} [{:.2f}, {:.2f}]".format(*v["p_improvement"])
                     + ("" if v["separated"] else "; not separated"))
                 body.append([ref, r["estimator"], r["ratio_clip"], r["update_leaf"], str(r["seeds"]),
-                             steps(r["env_steps"]),
-                             _iqm(r["iqm"]), vs])
+                             steps(r["env_steps"]), _iqm(r["iqm"]), vs])
             tables.append([f"{task}, deterministic evaluation at the budget (depth 2, "
                            "K = 8x2)", "",
                            *markdown_table(["cmd", "estimator", "ppo.ratio_clip", "tree.update_leaf",
