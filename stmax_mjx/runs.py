@@ -17,6 +17,8 @@ the benchmarks) can import it without importing the training loop.
 from __future__ import annotations
 
 import dataclasses
+import errno
+import fcntl
 import json
 import os
 import pathlib
@@ -110,13 +112,18 @@ def load_run_config(run_dir: pathlib.Path | str) -> config.Config:
 
 def prepare_run_dir(out: pathlib.Path, force: bool) -> None:
     """Make ``out`` an empty, writable run directory; one that exists and is not empty is refused
-    unless ``force`` (then it is removed first)."""
+    unless ``force`` (then its contents are removed first; the directory itself stays, so that a
+    `RunDirLock` taken on it still holds)."""
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         if not force:
             raise RunError(f"run directory {out} already exists; choose another --out, "
                            f"continue it with --resume {out}, or pass --force to overwrite it")
         if out.is_dir():
-            shutil.rmtree(out)
+            for child in out.iterdir():
+                if child.is_dir() and not child.is_symlink():
+                    shutil.rmtree(child)
+                else:
+                    child.unlink()
         else:
             out.unlink()
     out.mkdir(parents=True, exist_ok=True)
@@ -126,3 +133,48 @@ def prepare_run_dir(out: pathlib.Path, force: bool) -> None:
         probe.unlink()
     except OSError as e:
         raise RunError(f"cannot write to {out}: {e}") from None
+
+
+class RunDirLock:
+    """This process's hold on a run directory while it trains into it, so that a second process
+    training into the same directory (``--resume`` or ``--force`` of a run still training, or two
+    study drivers on one folder) stops with a `RunError` before it writes anything, instead of
+    writing the same files. The lock is the kernel's advisory lock on the directory (``flock``),
+    released when the process ends, however it ends; on a file system without such locks nothing
+    is held. ``enabled=False`` (processes other than 0 of a multi-process run) holds nothing.
+
+        with RunDirLock(out) as held:   # takes the lock where ``out`` exists already
+            prepare_run_dir(out, force)
+            held.acquire()              # where ``out`` was only made now
+    """
+
+    def __init__(self, out: pathlib.Path | str, enabled: bool = True):
+        self.out, self.enabled, self._fd = pathlib.Path(out), enabled, None
+
+    def acquire(self) -> None:
+        """Take the lock if it is not held and the directory exists; a `RunError` where another
+        process holds it."""
+        if not self.enabled or self._fd is not None or not self.out.is_dir():
+            return
+        fd = os.open(self.out, os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as e:
+            os.close(fd)
+            if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN):
+                raise RunError(f"run directory {self.out} is in use: another process is training "
+                               "into it; wait for it to end or stop it first") from None
+            return  # no advisory locks on this file system
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the descriptor releases its flock
+            self._fd = None
+
+    def __enter__(self) -> RunDirLock:
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()

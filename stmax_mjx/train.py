@@ -36,6 +36,7 @@ from stmax_mjx.ppo import PPO, TrainState
 from stmax_mjx.progress import CompileStatus
 from stmax_mjx.runs import (  # noqa: F401  (re-exported: their home was this module)
     MetricsLog,
+    RunDirLock,
     RunError,
     compile_key,
     default_preset,
@@ -309,13 +310,14 @@ def train(cfg: config.Config, out: pathlib.Path | str, *, force: bool = False,
     every process returns the summary. An error that a process's death can cause (a collective's
     connection reset) waits for the watchdog's verdict (`distributed.peers_checked`).
     """
-    with distributed.peers_checked():
-        return _train(cfg, out, force=force, progress=progress, resume=resume,
+    # process 0 holds the run directory while it trains (a second process training into it stops)
+    with distributed.peers_checked(), RunDirLock(out, enabled=distributed.is_main()) as held:
+        return _train(cfg, out, held, force=force, progress=progress, resume=resume,
                       stop_after=stop_after, devices=devices, hooks=hooks)
 
 
-def _train(cfg: config.Config, out: pathlib.Path | str, *, force: bool, progress: bool,
-           resume: bool, stop_after: int | None, devices: int | None,
+def _train(cfg: config.Config, out: pathlib.Path | str, held: RunDirLock, *, force: bool,
+           progress: bool, resume: bool, stop_after: int | None, devices: int | None,
            hooks: Sequence[Hook]) -> dict[str, Any]:
     out = pathlib.Path(out)
     processes, main = jax.process_count(), distributed.is_main()
@@ -335,6 +337,7 @@ def _train(cfg: config.Config, out: pathlib.Path | str, *, force: bool, progress
     if not resume:
         def prepare() -> None:
             prepare_run_dir(out, force)
+            held.acquire()  # a directory made only now
             (out / "config.yaml").write_text(config.dump(cfg))
 
         distributed.from_main(prepare)

@@ -231,6 +231,36 @@ def test_refuses_existing_run_dir_unless_forced(full_run, tmp_path, capsys):
     assert (full_run / "metrics.jsonl").read_text() == before
 
 
+def test_a_run_directory_being_trained_is_refused_and_kept(full_run, tmp_path, capsys):
+    """While another process trains into a run directory (here: holds its lock), `--force` and
+    `--resume` of it stop with one line and change nothing; once that process ends, the directory
+    is free again."""
+    import shutil
+    import subprocess
+    import sys
+
+    run = tmp_path / "busy"
+    shutil.copytree(full_run, run)
+    before = {p.name: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from stmax_mjx.runs import RunDirLock; "
+         "RunDirLock(sys.argv[1]).acquire(); print('held', flush=True); sys.stdin.read()", str(run)],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        for argv in (["train", "cartpole-balance", "--out", str(run), "--force", "--no-progress"],
+                     ["train", "--resume", str(run), "--no-progress"]):
+            assert cli.main(argv) == 2
+            err = capsys.readouterr().err
+            assert "in use" in err and str(run) in err and "Traceback" not in err
+        assert {p.name: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=60)
+    with train.RunDirLock(run) as held:  # the holder's lock ended with its process
+        assert held._fd is not None
+
+
 def test_corrupt_and_missing_checkpoints(full_run, tmp_path):
     template = train.Trainer.for_config(_cfg()).template()
     state, meta = checkpoint.load(checkpoint.find(full_run / "checkpoints"), template,
