@@ -2,7 +2,7 @@
 
     python benchmarks/lookahead.py RUN_DIR [RUN_DIR ...] --out FILE.json [--episodes 16]
     python benchmarks/lookahead.py RUN_DIR ... --out FILE.json --resume   # go on where it stopped
-    python benchmarks/lookahead.py --report FILE.json [--plot FILE.png]  # table / plot of FILE
+    python benchmarks/lookahead.py --report FILE.json [FILE.json ...] [--plot FILE.png]  # table / plot
 
 Each RUN_DIR is a trained run (any depth; PPO runs too). For each run the script evaluates, on MJX
 with full episodes from `stmax eval`'s episode stream, the run's own policy, then the same
@@ -168,14 +168,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="seed of the episodes (stmax eval --seed)")
     p.add_argument("--grid", default="default", choices=["default", "core", "small"])
     p.add_argument("--resume", action="store_true", help="keep the rows --out holds, measure the rest")
-    p.add_argument("--report", type=pathlib.Path, metavar="FILE", help="table of FILE, nothing run")
+    p.add_argument("--report", type=pathlib.Path, nargs="+", metavar="FILE",
+                   help="table (and --plot) of the rows of these files, nothing run; one mode")
     p.add_argument("--plot", type=pathlib.Path, metavar="FILE.png", help="return against task steps")
     p.add_argument("--force", action="store_true", help=FORCE_HELP)
     args = p.parse_args(argv)
     if args.report:
         import json
 
-        payload = json.loads(args.report.read_text())
+        files = [json.loads(f.read_text()) for f in args.report]
+        modes = {f["mode"] for f in files}
+        if len(modes) > 1:
+            p.error(f"--report: the files hold modes {', '.join(sorted(modes))}; give files of one mode")
+        payload = {**files[0], "rows": [r for f in files for r in f["rows"]]}
     else:
         runtime.setup()
         if not args.run_dirs or args.out is None:

@@ -122,3 +122,25 @@ def test_compute_study_arms_cost_what_the_table_says():
     assert wide1.train.total_env_steps == s1 * ppo.train.total_env_steps
     assert tree.train.total_env_steps == ppo.train.total_env_steps == a["budget"]
     assert tree.tree.edge_steps == a["edge_steps"] and runs.task_steps_per_env_step(ppo) == 1
+
+
+def _lookahead_file(path: pathlib.Path, task: str, mode: str, returns: list[float]) -> pathlib.Path:
+    rows = [{"run": f"runs/{task}", "task": task, "factor": "run" if i == 0 else "width",
+             "shape": f"shape{i}", "mode": mode, "episodes": 4, "task_steps_per_decision": 1 + 32 * i,
+             "lookahead_s": 0.04 * i, "return_mean": r, "return_std": 1.0, "return_iqm": r, "wall_s": 1.0}
+            for i, r in enumerate(returns)]
+    path.write_text(json.dumps({"mode": mode, "episodes": 4, "rows": rows}))
+    return path
+
+
+def test_lookahead_report_joins_files_of_one_mode_and_refuses_mixed_modes(tmp_path, capsys):
+    a = _lookahead_file(tmp_path / "a.json", "cartpole-swingup", "mean", [11.5, 22.5])
+    b = _lookahead_file(tmp_path / "b.json", "walker-walk", "mean", [33.5])
+    assert lookahead.main(["--report", str(a), str(b)]) == 0
+    out = capsys.readouterr().out
+    for task, r in (("cartpole-swingup", "11.5"), ("cartpole-swingup", "22.5"), ("walker-walk", "33.5")):
+        assert any(task in line and f"| {r} |" in line for line in out.splitlines()), (task, r)
+    c = _lookahead_file(tmp_path / "c.json", "walker-walk", "argmax", [44.5])
+    with pytest.raises(SystemExit):
+        lookahead.main(["--report", str(a), str(c)])
+    assert "modes argmax, mean" in capsys.readouterr().err
