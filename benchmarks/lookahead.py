@@ -80,11 +80,13 @@ def grid(name: str) -> list[Shape]:
         return [Shape(), Shape((4,), 2, 1.0, "base")]
     if name == "core":  # for the other modes: the policy alone, one and four edge steps
         return [Shape(), Shape((32,), 1, 1.0, "edge_steps"), Shape(**base, factor="base")]
-    # cheapest first (a stopped sweep keeps the most rows): the betas share the base's compile
+    # a stopped sweep keeps the most telling rows: first the base, each factor's cheapest other
+    # value and beta 0.01 (the candidates' plain average: what the look-ahead adds over averaging),
+    # then the rest, cheapest first (the betas share the base's compile)
     rows = [Shape(), Shape(**base, factor="base")]
-    rows += [Shape((32,), 4, b, "beta") for b in (0.01, 0.1, 10.0, 100.0)]
-    rows += [Shape((32,), m, 1.0, "edge_steps") for m in (1, 2)]
-    rows += [Shape((8,), 4, 1.0, "width")]
+    rows += [Shape((32,), 1, 1.0, "edge_steps"), Shape((8,), 4, 1.0, "width")]
+    rows += [Shape((32,), 4, 0.01, "beta"), Shape((32,), 2, 1.0, "edge_steps")]
+    rows += [Shape((32,), 4, b, "beta") for b in (0.1, 10.0, 100.0)]
     rows += [Shape((32,), 8, 1.0, "edge_steps"), Shape((128,), 4, 1.0, "width")]
     rows += [Shape((32, 4), 4, 1.0, "depth"), Shape((32,), 16, 1.0, "edge_steps")]
     rows += [Shape((32, 4, 2), 4, 1.0, "depth")]

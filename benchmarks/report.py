@@ -817,19 +817,31 @@ def headline(results: pathlib.Path) -> str:
         return (f"{_iqm(arm['iqm'])} ({steps(arm['task_steps'])}); env: {versus(arm, 'env')}, "
                 f"task: {versus(arm, 'task')}")
 
+    def plan_cell(task: str, src: Source, by: dict) -> str:
+        """PPO + tree at evaluation: this study's arm, else one of another study of the task on the
+        same card with a PPO run of its own, against which it is then compared."""
+        if "ppo+tree" in by:
+            return f"{_iqm(by['ppo+tree']['iqm'])}; env: {versus(by['ppo+tree'], 'env')}"
+        for other, data in found:
+            arms = {r["arm"]: r for r in data["modes"]["mean"]["tasks"].get(task, [])}
+            if other is not src and other.card == src.card and {"ppo", "ppo+tree"} <= set(arms):
+                return (f"{_iqm(arms['ppo+tree']['iqm'])}; env: {versus(arms['ppo+tree'], 'env')} "
+                        f"against its own PPO run, {_iqm(arms['ppo']['iqm'])} ({other.date[:10]})")
+        return "-"
+
     rows = []
     for src, data in found:
         for task, arms in data["modes"]["mean"]["tasks"].items():
             by = {r["arm"]: r for r in arms}
             if not {"ppo", "tree-m", "ppo-wide"} <= set(by):
                 continue
-            a, plan = data["arms"][task], by.get("ppo+tree")
+            a = data["arms"][task]
             rows.append([task, src.card_text(short=True), src.date[:10], str(by["tree-m"]["seeds"]),
                          steps(by["ppo"]["env_steps"]),
                          f"K = {'x'.join(map(str, a['branching']))}, m = {a['edge_steps']}",
                          _iqm(by["ppo"]["iqm"]), tree_cell(by.get("tree-m1")), tree_cell(by["tree-m"]),
                          f"{_iqm(by['ppo-wide']['iqm'])} ({steps(by['ppo-wide']['task_steps'])})",
-                         "-" if plan is None else f"{_iqm(plan['iqm'])}; env: {versus(plan, 'env')}"])
+                         plan_cell(task, src, by)])
     return "\n".join(markdown_table(
         ["task", "card", "date", "seeds", "env steps per seed", "tree", "PPO", "tree, m = 1, trained",
          "tree, m, trained", "PPO, more envs", "PPO + tree at evaluation"], rows)) + "\n"

@@ -116,6 +116,42 @@ def test_ratio_table_renders_a_synthetic_report(tmp_path):
             "not separated |") in lines
 
 
+
+def _study_json(folder: pathlib.Path, rows: list[dict], card: str, date: str, order: int) -> None:
+    folder.mkdir(parents=True)
+    (folder / "report.json").write_text(json.dumps({
+        "device": "cpu", "host": "a CPU", "jax": "9.9", "date": f"{date}T01:02:03+00:00",
+        "command": f"python s{order}", "trained_on": {"cheetah-run": [card]},
+        "arms": {"cheetah-run": {"branching": [16], "edge_steps": 2}},
+        "modes": {"mean": {"tasks": {"cheetah-run": rows}}}}))
+    (folder / "manifest.json").write_text(json.dumps(
+        {"runs": {"report.json": {"render": [{"block": "compute-study", "order": order}]}}}))
+
+
+def test_headline_takes_tree_at_evaluation_from_a_study_of_the_same_card_with_its_own_ppo(tmp_path):
+    """A study without ``ppo+tree`` gets the arm from another study of its task on the same card,
+    named as compared with that study's own PPO run; one of another card is not used."""
+    arm = {"seeds": 10, "env_steps": 122880, "task_steps": 122880}
+    vs = {"ppo_iqm": [1.0, 0.5, 1.5], "p_improvement": [0.9, 0.8, 1.0], "separated": True}
+    full = [{**arm, "arm": "ppo", "iqm": [150.0, 130.0, 180.0]},
+            {**arm, "arm": "tree-m", "task_steps": 3932160, "iqm": [297.0, 258.0, 339.0],
+             "vs_ppo_env": vs, "vs_ppo_task": {**vs, "separated": False}},
+            {**arm, "arm": "ppo-wide", "task_steps": 3932160, "iqm": [481.0, 439.0, 519.0]}]
+    plan = [{**arm, "arm": "ppo", "iqm": [153.6, 135.0, 184.8]},
+            {**arm, "arm": "ppo+tree", "iqm": [196.6, 170.2, 232.1],
+             "vs_ppo_env": {**vs, "separated": False}}]
+    _study_json(tmp_path / "a", full, "NVIDIA H100", "2026-12-21", 1)
+    _study_json(tmp_path / "b", plan, "NVIDIA H200", "2026-12-22", 2)
+    row = report.headline(tmp_path).splitlines()[2]
+    assert row.startswith("| cheetah-run | NVIDIA H100 | 2026-12-21 | 10 | 123k |") and row.endswith("| - |")
+    shutil.rmtree(tmp_path / "b")
+    _study_json(tmp_path / "b", plan, "NVIDIA H100", "2026-12-22", 2)
+    lines = report.headline(tmp_path).splitlines()
+    assert len(lines) == 3  # the study without tree arms has no row of its own
+    assert lines[2].endswith("| 196.6 [170.2, 232.1]; env: = against its own PPO run, 153.6 [135.0, 184.8] "
+                             "(2026-12-22) |")
+    assert "| 297.0 [258.0, 339.0] (3.93M); env: above, task: = |" in lines[2]
+
 def _copy(tmp_path: pathlib.Path) -> tuple[pathlib.Path, list[pathlib.Path]]:
     results = tmp_path / "results"
     shutil.copytree(report.RESULTS, results)
