@@ -97,3 +97,14 @@ def test_every_help_renders(command, capsys):
     text = capsys.readouterr().out
     assert text.startswith("usage: stmax")
     assert "``" not in text and "%%" not in text, text
+
+
+def test_python_dash_m_is_the_stmax_program():
+    """``python -m stmax_mjx`` runs the CLI: its output and its usage errors are the program's."""
+    done = subprocess.run([sys.executable, "-m", "stmax_mjx", "tasks", "--json"], capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert [r["name"] for r in json.loads(done.stdout)] == tasks.names()
+    bad = subprocess.run([sys.executable, "-m", "stmax_mjx", "no-such-command"], capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 2 and "invalid choice: 'no-such-command'" in bad.stderr
