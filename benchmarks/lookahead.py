@@ -134,6 +134,10 @@ COLUMNS = [("task", "task", ""), ("factor", "factor", ""), ("shape", "tree at ev
            ("return_std", "std", ".1f"), ("return_iqm", "IQM", ".1f"), ("wall_s", "eval s", ".0f")]
 
 
+FACTORS = (("run", "*"), ("base", "o"), ("width", "s"), ("edge_steps", "^"), ("depth", "D"),
+           ("beta", "v"))
+
+
 def plot(payload: dict[str, Any], out: pathlib.Path) -> None:
     import matplotlib
 
@@ -145,18 +149,20 @@ def plot(payload: dict[str, Any], out: pathlib.Path) -> None:
     fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.6), squeeze=False)
     for ax, name in zip(axes[0], names, strict=True):
         mine = [r for r in rows if r["task"] == name]
-        for factor, marker in (("run", "*"), ("base", "o"), ("width", "s"), ("edge_steps", "^"),
-                               ("depth", "D"), ("beta", "v")):
+        for i, (factor, marker) in enumerate(FACTORS):  # one colour and marker per factor in every panel
             sel = [r for r in mine if r["factor"] == factor]
             if sel:
                 ax.errorbar([r["task_steps_per_decision"] for r in sel], [r["return_mean"] for r in sel],
                             yerr=[r["return_std"] / np.sqrt(r["episodes"]) for r in sel], fmt=marker,
-                            label=factor, capsize=2)
+                            color=f"C{i}", capsize=2)
         ax.set_xscale("log")
         ax.set_title(name)
         ax.set_xlabel("task steps per decision")
         ax.set_ylabel(f"return ({mine[0]['mode']}, mean +- s.e.)")
-    axes[0][-1].legend(fontsize=7)
+    shown = {r["factor"] for r in rows}
+    handles = [plt.Line2D([], [], color=f"C{i}", marker=m, linestyle="", label=f)
+               for i, (f, m) in enumerate(FACTORS) if f in shown]
+    axes[0][-1].legend(handles=handles, fontsize=7)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
 
