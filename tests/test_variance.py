@@ -284,6 +284,14 @@ def test_leaf_ratios_are_to_the_lowest_depth_with_a_leaf():
     one = [result(2, 1.0, 1.0)]  # one depth: nothing to divide by
     variance.add_ratios(one, 0.9, 200)
     assert "ratio_to_base" not in one[0] and "ratio_to_depth0" not in one[0]
+    # Held edges: a leaf at depth d is d * m control steps deep, and gamma is per control step.
+    held = [result(1, 1.0, 1.0), result(3, 2.0, 3.0)]
+    for r in held:
+        r["tree"] = {"depth": r["depth"], "edge_steps": 4}
+    variance.add_ratios(held, 0.9, 200)
+    assert held[0]["gamma_2d"] == pytest.approx(0.9 ** 8)
+    assert held[1]["gamma_2d"] == pytest.approx(0.9 ** 24)
+    assert held[1]["ratio_to_base"]["leaf"]["gamma_2d"] == pytest.approx(0.9 ** 16)
 
 
 def test_table_header_states_the_source_as_text():

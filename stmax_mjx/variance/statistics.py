@@ -131,9 +131,16 @@ def add_ratios(results: list[dict[str, Any]], gamma: float, bootstrap: int) -> N
     seeds and batches) for the proposal group, and the paper's gamma^(2d) (``ratio_to_depth0``,
     ``gamma_2d``). The leaf group exists from depth 1: beside each configuration above the lowest
     depth measured with a leaf group, its leaf figures' ratios to that depth's (``ratio_to_base``:
-    with ``base_depth`` and the bound's gamma^(2(d - base_depth)))."""
+    with ``base_depth`` and the bound's gamma^(2(d - base_depth))).
+
+    The discount is per control step: with held edges (``tree.edge_steps`` m in a configuration's
+    ``tree``) a leaf at depth d lies d * m control steps below the root, so ``gamma_2d`` is
+    gamma^(2 d m), and the leaf's ratio carries gamma^(2 (d - base_depth) m)."""
+    def steps(r: dict[str, Any]) -> int:  # control steps from the root to a leaf
+        return r["depth"] * int((r.get("tree") or {}).get("edge_steps", 1))
+
     for r in results:
-        r["gamma_2d"] = gamma ** (2 * r["depth"])
+        r["gamma_2d"] = gamma ** (2 * steps(r))
     base = next((r for r in results if r["depth"] == 0), None)
     if base is not None:
         for r in results:
@@ -156,4 +163,4 @@ def add_ratios(results: list[dict[str, Any]], gamma: float, bootstrap: int) -> N
             idx = bootstrap_indices(Kn.shape[0], Kn.shape[1], bootstrap)
             r.setdefault("ratio_to_base", {})[group] = {
                 **ratio(Kn, Kd, idx), "base_depth": low["depth"],
-                "gamma_2d": gamma ** (2 * (r["depth"] - low["depth"]))}
+                "gamma_2d": gamma ** (2 * (steps(r) - steps(low)))}
