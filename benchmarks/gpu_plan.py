@@ -12,7 +12,10 @@ then gets ``learning.py --report`` (its table and ``learning.json``, cut runs in
 ``--pack`` writes ``RUNS`` into one ``.tar.gz`` (a device returns few files), without the
 checkpoints unless ``--pack-checkpoints``. Running the plan again on the same folder (on a device:
 the next call on the same machine, whose working tree keeps ``RUNS``) goes on where it stopped:
-`learning.py` reuses complete runs and resumes cut ones from their last checkpoint. ``--steps``
+`learning.py` reuses complete runs and resumes cut ones from their last checkpoint, and the jobs
+load their compiled functions from JAX's persistent compilation cache in ``RUNS/.jax_cache``
+instead of compiling them again (``--no-compile-cache``: compile afresh; the pack leaves the cache
+out). ``--steps``
 and ``--seeds`` replace every job's (a quick check of a plan; its runs are not the plan's).
 ``RUNS/plan.json`` keeps, over the calls on one folder, each job's status and its learning.py
 arguments as run.
@@ -199,12 +202,29 @@ def stop(running: dict[str, tuple[subprocess.Popen, Any]], grace: float) -> None
             proc.wait()
 
 
+CACHE = ".jax_cache"  # RUNS/.jax_cache: the jobs' persistent compilation cache
+
+
+def job_env(runs: pathlib.Path, cache: bool) -> dict[str, str]:
+    """The jobs' environment: device memory shared (no preallocation) and, with ``cache``, JAX's
+    persistent compilation cache in ``RUNS/.jax_cache``, so that a job resumed by a later call on
+    the same machine loads its compiled functions instead of compiling them again (a walker-walk
+    tree arm compiles for minutes)."""
+    env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+    if cache:
+        env["JAX_COMPILATION_CACHE_DIR"] = str((runs / CACHE).resolve())
+        env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1"
+    return env
+
+
 def pack(runs: pathlib.Path, path: pathlib.Path, checkpoints: bool = False) -> None:
     """``runs`` into the ``.tar.gz`` at ``path`` (a device returns few, small files): without the
     runs' ``checkpoints/`` folders unless ``checkpoints`` (they can be hundreds of MB per run and
     stay in ``runs`` for the next call on the same machine)."""
     def keep(info: tarfile.TarInfo) -> tarfile.TarInfo | None:
         parts = pathlib.PurePosixPath(info.name).parts
+        if CACHE in parts:  # compiled functions: for this machine only
+            return None
         return info if checkpoints or "checkpoints" not in parts else None
 
     with tarfile.open(path, "w:gz") as tar:
@@ -240,6 +260,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", default="", help="comma-separated job names (default: all)")
     p.add_argument("--steps", type=int, help="override every job's env steps per seed (a quick check)")
     p.add_argument("--seeds", type=int, help="override every job's seeds (a quick check)")
+    p.add_argument("--no-compile-cache", action="store_true",
+                   help="compile every job afresh (default: JAX's persistent compilation cache in "
+                        "RUNS/.jax_cache, left out of --pack)")
     args = p.parse_args(argv)
     jobs = [(name, override(largs, args.steps, args.seeds)) for name, largs in PLANS[args.plan]]
     if args.only:
@@ -253,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--parallel {args.parallel}: must be >= 1")
     runs = pathlib.Path(args.runs)
     runs.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}  # jobs share the device memory
+    env = job_env(runs, not args.no_compile_cache)
     t0 = time.monotonic()
     pending, running, status = list(jobs), {}, {}
     signal.signal(signal.SIGTERM, _interrupt)

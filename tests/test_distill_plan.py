@@ -302,3 +302,24 @@ def test_leaf_design_trains_and_measures_a_learned_leaf_by_variant_behaviour_and
     ns.stages = ["init"]  # the initial parameters alone: no training run
     init = variance_study.plan_leaf(ns)
     assert init and all(j.kind == "measure" and j.needs is None for j in init)
+
+
+def test_jobs_share_a_compile_cache_that_the_pack_leaves_out(tmp_path, monkeypatch):
+    """A plan's jobs get JAX's persistent compilation cache in RUNS/.jax_cache (so that a call
+    resuming them on the same machine does not compile again); the pack holds the runs but neither
+    the cache nor the checkpoints."""
+    import tarfile
+
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    env = gpu_plan.job_env(tmp_path, cache=True)
+    assert env["JAX_COMPILATION_CACHE_DIR"] == str((tmp_path / ".jax_cache").resolve())
+    assert env["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
+    assert "JAX_COMPILATION_CACHE_DIR" not in gpu_plan.job_env(tmp_path, cache=False)
+    for rel in (".jax_cache/xla_entry", "job/run/checkpoints/ckpt_1.msgpack", "job/run/metrics.jsonl"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text("x")
+    gpu_plan.pack(tmp_path, tmp_path.parent / "p.tar.gz")
+    with tarfile.open(tmp_path.parent / "p.tar.gz") as tar:
+        names = tar.getnames()
+    assert f"{tmp_path.name}/job/run/metrics.jsonl" in names
+    assert not any(".jax_cache" in n or "checkpoints" in n for n in names)
