@@ -28,6 +28,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from stmax_mjx import variance  # noqa: E402
+from stmax_mjx.variance.command import format_normaliser  # noqa: E402
 
 DOC = ROOT / "docs" / "variance.md"
 # The committed study folders that docs/variance.md renders (the default of DIR).
@@ -99,6 +100,61 @@ def stage_rows(docs: dict[str, dict], bootstrap: int = 1000) -> list[list[str]]:
     return rows
 
 
+# ``--design leaf`` jobs (benchmarks/variance_study.py): GROUP-dD (a run of that depth at its own
+# checkpoints), GROUP-shared and GROUP-shared-betaB (one set of parameters at every depth).
+LEAF_JOB = re.compile(r"^(?P<group>.+?)-(?:d(?P<depth>\d+)|shared(?:-beta(?P<beta>[^-]+))?)$")
+
+
+def is_leaf(doc: dict) -> bool:
+    """Whether a measurement has the learned leaf's gradient (a ``--design leaf`` job)."""
+    return any("leaf" in c["groups"] for c in doc["configs"])
+
+
+def leaf_rows(task: str, docs: dict[str, dict]) -> list[list[str]]:
+    """One row per leaf measurement and depth: the leaf group's figures and, for a shared
+    measurement, their ratios to its lowest depth (paired: same seeds and batches) beside the
+    bound's gamma^(2 (d - d0) m); a run at its own checkpoints has no paired ratio."""
+    import tasks
+
+    dt = tasks.describe(task)["control_timestep"]
+    rows = []
+    for job in sorted(docs):
+        doc = docs[job]
+        if not is_leaf(doc):
+            continue
+        m = LEAF_JOB.match(job)
+        group = m["group"] if m else job
+        params = ("own run" if m and m["depth"] else "shared"
+                  + (f", beta {m['beta']}" if m and m["beta"] else ""))
+        for c in doc["configs"]:
+            v = c["groups"].get("leaf")
+            if v is None:
+                continue
+            d, es = c["depth"], int(c.get("tree", {}).get("edge_steps", 1))
+            rat = c.get("ratio_to_base", {}).get("leaf")
+            raw = ci(rat, "variance", "n/a") if rat else ""
+            nv = ci(rat, "normalized_variance", "n/a") if rat else ""
+            bound = f"{rat['gamma_2d']:.3f} (to d{rat['base_depth']})" if rat else ""
+            rows.append([group, params, str(d), str(es), f"{d * es * dt:.2f}", ci(v, "variance"), raw,
+                         ci(v, "normalized_variance"), nv, bound, ci(v, "cosine")])
+    return rows
+
+
+LEAF_HEAD = ["group", "parameters", "depth", "edge steps", "look-ahead (s)", "leaf variance tr Cov",
+             "ratio to lowest depth", "normalised variance", "ratio to lowest depth",
+             "gamma^(2 (d - d0) m)", "cosine"]
+
+
+def checkpoints(src: dict) -> str:
+    """`` (checkpoint iterations per seed ..., returns ... of final ...)``; empty at initial
+    parameters."""
+    if src.get("initial"):
+        return ""
+    return (f" (checkpoint iterations per seed {src.get('iterations')}, returns "
+            f"{[round(x, 1) for x in src.get('returns', [])]} of final "
+            f"{[round(x, 1) for x in src.get('final_returns', [])]})")
+
+
 def render(studies: list[pathlib.Path], figures: pathlib.Path, write: bool = True) -> str:
     data = read(studies)
     if not data:
@@ -115,11 +171,13 @@ def render(studies: list[pathlib.Path], figures: pathlib.Path, write: bool = Tru
                          + (" (**tiny size: a validation, not results**)" if tiny else ""))
     lines.append("")
     any_doc = next(iter(next(iter(data.values())).values()))
+    any_leaf = any(is_leaf(d) for st in data.values() for docs in st.values() for d in docs.values())
     first = next(iter(any_doc.values()))
     lines.append(f"Each measurement: {first['seeds']} seeds x {first['batches']} batches of "
                  f"{first['num_envs']} envs x {first['num_steps']} steps, warm-up {first['warmup']}, "
                  f"{first['bootstrap']} bootstrap replicates; gamma = {first['gamma']}. "
-                 "Group: the proposal phi. Intervals: bootstrap 95% over batches.")
+                 "Group: the proposal phi" + ("; in the learned leaf's tables, the leaf score's "
+                 "parameters theta" if any_leaf else "") + ". Intervals: bootstrap 95% over batches.")
     lines.append("")
     head = ["config", "depth", "variance tr Cov", "ratio to depth 0", "normalised variance",
             "ratio to depth 0", "gamma^2d", "cosine"]
@@ -128,21 +186,40 @@ def render(studies: list[pathlib.Path], figures: pathlib.Path, write: bool = Tru
             if stage not in stages:
                 continue
             docs = stages[stage]
-            src = next(iter(docs.values()))["source"]
-            where = "" if src.get("initial") else (
-                f" (checkpoint iterations per seed {src.get('iterations')}, returns "
-                f"{[round(x, 1) for x in src.get('returns', [])]} of final "
-                f"{[round(x, 1) for x in src.get('final_returns', [])]})")
             cards = ", ".join(sorted({f"{d['device']} {d['date']}" for d in docs.values()}))
-            lines.append(f"**{task}, {STAGE_TITLES.get(stage, stage)}**{where}; measured on {cards}")
+            value = {j: d for j, d in docs.items() if not is_leaf(d)}
+            if value:
+                where = checkpoints(next(iter(value.values()))["source"])
+                lines.append(f"**{task}, {STAGE_TITLES.get(stage, stage)}**{where}; measured on {cards}")
+                lines.append("")
+                lines.append("| " + " | ".join(head) + " |")
+                lines.append("|" + "---|" * len(head))
+                lines += ["| " + " | ".join(r) + " |" for r in stage_rows(value)]
+                lines.append("")
+            leaf = leaf_rows(task, docs)
+            if leaf:
+                norms = sorted({format_normaliser(d) for d in docs.values() if is_leaf(d)})
+                lines.append(f"**{task}, {STAGE_TITLES.get(stage, stage)}, the learned leaf's "
+                             f"gradient**; measured on {cards}; normaliser: {'; '.join(norms)}")
+                lines.append("")
+                lines.append("| " + " | ".join(LEAF_HEAD) + " |")
+                lines.append("|" + "---|" * len(LEAF_HEAD))
+                lines += ["| " + " | ".join(r) + " |" for r in leaf]
+                lines.append("")
+                for job in sorted(docs):
+                    where = checkpoints(docs[job]["source"])
+                    if is_leaf(docs[job]) and where:
+                        lines.append(f"- {job}: {where.strip()[1:-1]}")
+                if lines[-1].startswith("- "):
+                    lines.append("")
+        if any(not is_leaf(d) for docs in stages.values() for d in docs.values()):
+            name = plot(task, stages, figures).name if write else f"variance-{task}.png"
+            lines.append(f"![{task}](figures/{name})")
             lines.append("")
-            lines.append("| " + " | ".join(head) + " |")
-            lines.append("|" + "---|" * len(head))
-            lines += ["| " + " | ".join(r) + " |" for r in stage_rows(docs)]
+        if any(is_leaf(d) for docs in stages.values() for d in docs.values()):
+            name = plot_leaf(task, stages, figures).name if write else f"variance-leaf-{task}.png"
+            lines.append(f"![{task}, the learned leaf](figures/{name})")
             lines.append("")
-        name = plot(task, stages, figures).name if write else f"variance-{task}.png"
-        lines.append(f"![{task}](figures/{name})")
-        lines.append("")
     return "\n".join(lines)
 
 
@@ -181,6 +258,50 @@ def plot(task: str, stages: dict, folder: pathlib.Path) -> pathlib.Path:
     fig.tight_layout()
     folder.mkdir(parents=True, exist_ok=True)
     out = folder / f"variance-{task}.png"
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def plot_leaf(task: str, stages: dict, folder: pathlib.Path) -> pathlib.Path:
+    """The leaf group's normalised variance against look-ahead seconds (depth x edge steps x
+    control timestep), one line per shared measurement (group, beta) and stage, with its 95%
+    interval."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    import tasks
+
+    dt = tasks.describe(task)["control_timestep"]
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    positive = False
+    for stage, docs in stages.items():
+        for job in sorted(docs):
+            m = LEAF_JOB.match(job)
+            if not is_leaf(docs[job]) or not m or m["depth"]:
+                continue
+            pts = [(c["depth"] * int(c.get("tree", {}).get("edge_steps", 1)) * dt, c["groups"]["leaf"])
+                   for c in docs[job]["configs"] if "leaf" in c["groups"]]
+            x = np.array([p[0] for p in pts])
+            nv = [(g["normalized_variance"], *g["normalized_variance_ci"]) for _, g in pts]
+            y, lo, hi = (np.array([np.nan if t[i] is None else float(t[i]) for t in nv]) for i in range(3))
+            (line,) = ax.plot(x, y, marker="o", label=f"{job}, {STAGE_TITLES.get(stage, stage)}")
+            ax.fill_between(x, lo, np.where(np.isnan(hi), np.nanmax(np.r_[y, lo, 0.0]) * 10, hi),
+                            color=line.get_color(), alpha=0.15, lw=0)
+            positive |= bool(np.any(y[np.isfinite(y)] > 0))
+    if positive:
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+    ax.set_xlabel("look-ahead (s): depth x edge steps x control timestep")
+    ax.set_ylabel("normalised variance of the leaf gradient")
+    ax.set_title(f"{task}: the learned leaf's gradient")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    folder.mkdir(parents=True, exist_ok=True)
+    out = folder / f"variance-leaf-{task}.png"
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out

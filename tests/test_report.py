@@ -238,3 +238,52 @@ def test_the_variance_doc_matches_the_committed_study():
     import variance_report
 
     assert variance_report.main(["--check"]) == 0
+
+
+def test_variance_leaf_tables(tmp_path):
+    """A ``--design leaf`` study renders its own table: per job and depth the leaf group's
+    figures, the look-ahead in seconds (depth x edge steps x cartpole's 0.01 s control step), and
+    for a shared measurement the paired ratio to its lowest depth beside the bound's
+    gamma^(2 (d - d0) m); a run at its own checkpoints gets no ratio."""
+    import variance_report
+
+    def stats(nv):
+        return {"variance": 2 * nv, "variance_ci": [nv, 3 * nv], "normalized_variance": nv,
+                "normalized_variance_ci": [nv / 2, 2 * nv], "cosine": 0.5, "cosine_ci": [0.4, 0.6]}
+
+    def config(depth, nv, ratio=None):
+        c = {"depth": depth, "tree": {"depth": depth, "edge_steps": 4},
+             "groups": {"proposal": stats(1.0), "leaf": stats(nv)}}
+        if ratio is not None:
+            c["ratio_to_base"] = {"leaf": {**stats(ratio), "base_depth": 1, "gamma_2d": 0.99 ** 16}}
+        return c
+
+    head = {"kind": "stmax-variance", "task": "cartpole-swingup", "seeds": 5, "batches": 32,
+            "num_envs": 64, "num_steps": 32, "warmup": 200, "bootstrap": 1000, "gamma": 0.99,
+            "device": "cpu", "date": "2026-12-22"}
+    stage = tmp_path / "cartpole-swingup" / "init"
+    stage.mkdir(parents=True)
+    (stage / "C-m4-shared.json").write_text(json.dumps(
+        {**head, "source": {"initial": True}, "normaliser": {"statistics": "visited states",
+                                                             "steps": 232, "envs": 64},
+         "configs": [config(1, 0.5), config(3, 0.25, ratio=0.5)]}))
+    r30 = tmp_path / "cartpole-swingup" / "r30"
+    r30.mkdir()
+    (r30 / "C-m4-d2.json").write_text(json.dumps(
+        {**head, "source": {"iterations": [40], "returns": [300.0], "final_returns": [900.0]},
+         "configs": [config(2, 0.75)]}))
+    doc = tmp_path / "variance.md"
+    doc.write_text("<!-- variance:tables -->\n<!-- /variance -->\n")
+    assert variance_report.main([str(tmp_path), "--doc", str(doc), "--figures", str(tmp_path / "f")]) == 0
+    text = doc.read_text()
+    rows = [line for line in text.splitlines() if line.startswith("| C-m4")]
+    assert rows == [
+        "| C-m4 | shared | 1 | 4 | 0.04 | 1 [0.5, 1.5] |  | 0.5 [0.25, 1] |  |  | 0.5 [0.4, 0.6] |",
+        f"| C-m4 | shared | 3 | 4 | 0.12 | 0.5 [0.25, 0.75] | 1 [0.5, 1.5] | 0.25 [0.125, 0.5] | "
+        f"0.5 [0.25, 1] | {0.99 ** 16:.3f} (to d1) | 0.5 [0.4, 0.6] |",
+        "| C-m4 | own run | 2 | 4 | 0.08 | 1.5 [0.75, 2.25] |  | 0.75 [0.375, 1.5] |  |  | 0.5 [0.4, 0.6] |",
+    ]
+    assert "normaliser: statistics of the visited states (232 steps x 64 envs per seed)" in text
+    assert "- C-m4-d2: checkpoint iterations per seed [40], returns [300.0] of final [900.0]" in text
+    assert (tmp_path / "f" / "variance-leaf-cartpole-swingup.png").is_file()
+    assert "variance-cartpole-swingup.png" not in text  # no value-leaf study: no proposal figure
