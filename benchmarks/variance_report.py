@@ -32,7 +32,8 @@ from stmax_mjx.variance.command import format_normaliser  # noqa: E402
 
 DOC = ROOT / "docs" / "variance.md"
 # The committed study folders that docs/variance.md renders (the default of DIR).
-STUDIES = (ROOT / "benchmarks" / "results" / "cpu" / "variance-2026-12-16",)
+STUDIES = (ROOT / "benchmarks" / "results" / "cpu" / "variance-2026-12-16",
+           ROOT / "benchmarks" / "results" / "cpu" / "variance-leaf-2026-12-22")
 STAGE_TITLES = {"init": "initial parameters", "r30": "checkpoints at 30% of the final return",
                 "r70": "checkpoints at 70% of the final return"}
 _BLOCK = re.compile(r"(<!-- variance:tables -->\n)(.*?)(<!-- /variance -->)", re.S)
@@ -186,11 +187,14 @@ def render(studies: list[pathlib.Path], figures: pathlib.Path, write: bool = Tru
             if stage not in stages:
                 continue
             docs = stages[stage]
-            cards = ", ".join(sorted({f"{d['device']} {d['date']}" for d in docs.values()}))
+            def cards(some):
+                return ", ".join(sorted({f"{d['device']} {d['date']}" for d in some}))
+
             value = {j: d for j, d in docs.items() if not is_leaf(d)}
             if value:
                 where = checkpoints(next(iter(value.values()))["source"])
-                lines.append(f"**{task}, {STAGE_TITLES.get(stage, stage)}**{where}; measured on {cards}")
+                lines.append(f"**{task}, {STAGE_TITLES.get(stage, stage)}**{where}; measured on "
+                             f"{cards(value.values())}")
                 lines.append("")
                 lines.append("| " + " | ".join(head) + " |")
                 lines.append("|" + "---|" * len(head))
@@ -200,7 +204,8 @@ def render(studies: list[pathlib.Path], figures: pathlib.Path, write: bool = Tru
             if leaf:
                 norms = sorted({format_normaliser(d) for d in docs.values() if is_leaf(d)})
                 lines.append(f"**{task}, {STAGE_TITLES.get(stage, stage)}, the learned leaf's "
-                             f"gradient**; measured on {cards}; normaliser: {'; '.join(norms)}")
+                             f"gradient**; measured on {cards(d for d in docs.values() if is_leaf(d))}; "
+                             f"normaliser: {'; '.join(norms)}")
                 lines.append("")
                 lines.append("| " + " | ".join(LEAF_HEAD) + " |")
                 lines.append("|" + "---|" * len(LEAF_HEAD))
