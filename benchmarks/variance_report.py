@@ -257,12 +257,18 @@ def plot(task: str, stages: dict, folder: pathlib.Path) -> pathlib.Path:
                           for c in doc["configs"]}))
     ax.set_xlabel("tree depth (4: max_width 32)")
     ax.set_ylabel("normalised variance of the proposal gradient")
-    ax.set_title(task)
+    return save(fig, ax, task, folder / f"variance-{task}.png", 8)
+
+
+def save(fig, ax, title: str, out: pathlib.Path, legend_size: int) -> pathlib.Path:
+    """Title, grid and legend on ``ax``; ``fig`` written to ``out`` and closed."""
+    import matplotlib.pyplot as plt
+
+    ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=legend_size)
     fig.tight_layout()
-    folder.mkdir(parents=True, exist_ok=True)
-    out = folder / f"variance-{task}.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
@@ -301,15 +307,7 @@ def plot_leaf(task: str, stages: dict, folder: pathlib.Path) -> pathlib.Path:
         ax.set_yscale("log")
     ax.set_xlabel("look-ahead (s): depth x edge steps x control timestep")
     ax.set_ylabel("normalised variance of the leaf gradient")
-    ax.set_title(f"{task}: the learned leaf's gradient")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=6)
-    fig.tight_layout()
-    folder.mkdir(parents=True, exist_ok=True)
-    out = folder / f"variance-leaf-{task}.png"
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save(fig, ax, f"{task}: the learned leaf's gradient", folder / f"variance-leaf-{task}.png", 6)
 
 
 def main(argv: list[str] | None = None) -> int:
