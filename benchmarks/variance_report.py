@@ -112,17 +112,16 @@ def is_leaf(doc: dict) -> bool:
 
 
 def leaf_rows(task: str, docs: dict[str, dict]) -> list[list[str]]:
-    """One row per leaf measurement and depth: the leaf group's figures and, for a shared
-    measurement, their ratios to its lowest depth (paired: same seeds and batches) beside the
-    bound's gamma^(2 (d - d0) m); a run at its own checkpoints has no paired ratio."""
+    """One row per leaf measurement (``docs``: ``--design leaf`` jobs) and depth: the leaf
+    group's figures and, for a shared measurement, their ratios to its lowest depth (paired: same
+    seeds and batches) beside the bound's gamma^(2 (d - d0) m); a run at its own checkpoints has
+    no paired ratio."""
     import tasks
 
     dt = tasks.describe(task)["control_timestep"]
     rows = []
     for job in sorted(docs):
         doc = docs[job]
-        if not is_leaf(doc):
-            continue
         m = LEAF_JOB.match(job)
         group = m["group"] if m else job
         params = ("own run" if m and m["depth"] else "shared"
@@ -136,7 +135,7 @@ def leaf_rows(task: str, docs: dict[str, dict]) -> list[list[str]]:
             raw = ci(rat, "variance", "n/a") if rat else ""
             nv = ci(rat, "normalized_variance", "n/a") if rat else ""
             bound = f"{rat['gamma_2d']:.3f} (to d{rat['base_depth']})" if rat else ""
-            rows.append([group, params, str(d), str(es), f"{d * es * dt:.2f}", ci(v, "variance"), raw,
+            rows.append([group, params, str(d), str(es), f"{lookahead_s(c, dt):.2f}", ci(v, "variance"), raw,
                          ci(v, "normalized_variance"), nv, bound, ci(v, "cosine")])
     return rows
 
@@ -147,13 +146,29 @@ LEAF_HEAD = ["group", "parameters", "depth", "edge steps", "look-ahead (s)", "le
 
 
 def checkpoints(src: dict) -> str:
-    """`` (checkpoint iterations per seed ..., returns ... of final ...)``; empty at initial
+    """``checkpoint iterations per seed ..., returns ... of final ...``; empty at initial
     parameters."""
     if src.get("initial"):
         return ""
-    return (f" (checkpoint iterations per seed {src.get('iterations')}, returns "
+    return (f"checkpoint iterations per seed {src.get('iterations')}, returns "
             f"{[round(x, 1) for x in src.get('returns', [])]} of final "
-            f"{[round(x, 1) for x in src.get('final_returns', [])]})")
+            f"{[round(x, 1) for x in src.get('final_returns', [])]}")
+
+
+def lookahead_s(config: dict, dt: float) -> float:
+    """A configuration's look-ahead in seconds: depth x edge steps x the control timestep."""
+    return config["depth"] * int(config.get("tree", {}).get("edge_steps", 1)) * dt
+
+
+def table(head: list[str], rows: list[list[str]]) -> list[str]:
+    """A Markdown table's lines, then a blank line."""
+    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head),
+            *["| " + " | ".join(r) + " |" for r in rows], ""]
+
+
+def cards(docs) -> str:
+    """The devices and dates the measurements ran on."""
+    return ", ".join(sorted({f"{d['device']} {d['date']}" for d in docs}))
 
 
 def render(studies: list[pathlib.Path], figures: pathlib.Path, write: bool = True) -> str:
@@ -187,36 +202,24 @@ def render(studies: list[pathlib.Path], figures: pathlib.Path, write: bool = Tru
             if stage not in stages:
                 continue
             docs = stages[stage]
-            def cards(some):
-                return ", ".join(sorted({f"{d['device']} {d['date']}" for d in some}))
-
             value = {j: d for j, d in docs.items() if not is_leaf(d)}
+            leaf = {j: d for j, d in docs.items() if is_leaf(d)}
             if value:
                 where = checkpoints(next(iter(value.values()))["source"])
-                lines.append(f"**{task}, {STAGE_TITLES.get(stage, stage)}**{where}; measured on "
-                             f"{cards(value.values())}")
+                lines.append(f"**{task}, {STAGE_TITLES.get(stage, stage)}**"
+                             f"{f' ({where})' if where else ''}; measured on {cards(value.values())}")
                 lines.append("")
-                lines.append("| " + " | ".join(head) + " |")
-                lines.append("|" + "---|" * len(head))
-                lines += ["| " + " | ".join(r) + " |" for r in stage_rows(value)]
-                lines.append("")
-            leaf = leaf_rows(task, docs)
+                lines += table(head, stage_rows(value))
             if leaf:
-                norms = sorted({format_normaliser(d) for d in docs.values() if is_leaf(d)})
+                norms = sorted({format_normaliser(d) for d in leaf.values()})
                 lines.append(f"**{task}, {STAGE_TITLES.get(stage, stage)}, the learned leaf's "
-                             f"gradient**; measured on {cards(d for d in docs.values() if is_leaf(d))}; "
+                             f"gradient**; measured on {cards(leaf.values())}; "
                              f"normaliser: {'; '.join(norms)}")
                 lines.append("")
-                lines.append("| " + " | ".join(LEAF_HEAD) + " |")
-                lines.append("|" + "---|" * len(LEAF_HEAD))
-                lines += ["| " + " | ".join(r) + " |" for r in leaf]
-                lines.append("")
-                for job in sorted(docs):
-                    where = checkpoints(docs[job]["source"])
-                    if is_leaf(docs[job]) and where:
-                        lines.append(f"- {job}: {where.strip()[1:-1]}")
-                if lines[-1].startswith("- "):
-                    lines.append("")
+                lines += table(LEAF_HEAD, leaf_rows(task, leaf))
+                runs = [f"- {job}: {checkpoints(d['source'])}" for job, d in sorted(leaf.items())
+                        if checkpoints(d["source"])]
+                lines += [*runs, ""] if runs else []
         if any(not is_leaf(d) for docs in stages.values() for d in docs.values()):
             name = plot(task, stages, figures).name if write else f"variance-{task}.png"
             lines.append(f"![{task}](figures/{name})")
@@ -293,8 +296,8 @@ def plot_leaf(task: str, stages: dict, folder: pathlib.Path) -> pathlib.Path:
             m = LEAF_JOB.match(job)
             if not is_leaf(docs[job]) or not m or m["depth"]:
                 continue
-            pts = [(c["depth"] * int(c.get("tree", {}).get("edge_steps", 1)) * dt, c["groups"]["leaf"])
-                   for c in docs[job]["configs"] if "leaf" in c["groups"]]
+            pts = [(lookahead_s(c, dt), c["groups"]["leaf"]) for c in docs[job]["configs"]
+                   if "leaf" in c["groups"]]
             x = np.array([p[0] for p in pts])
             nv = [(g["normalized_variance"], *g["normalized_variance_ci"]) for _, g in pts]
             y, lo, hi = (np.array([np.nan if t[i] is None else float(t[i]) for t in nv]) for i in range(3))
