@@ -3,6 +3,9 @@
     python benchmarks/lookahead.py RUN_DIR [RUN_DIR ...] --out FILE.json [--episodes 16]
     python benchmarks/lookahead.py RUN_DIR ... --out FILE.json --resume   # go on where it stopped
     python benchmarks/lookahead.py --report FILE.json [FILE.json ...] [--plot FILE.png]  # table / plot
+    python benchmarks/lookahead.py --list                       # the grid's rows by index
+    python benchmarks/lookahead.py RUN_DIR --out PART.json --rows 0,1,4    # some rows (in parallel)
+    python benchmarks/lookahead.py --report PART1.json PART2.json --out ALL.json   # join the parts
 
 Each RUN_DIR is a trained run (any depth; PPO runs too). For each run the script evaluates, on MJX
 with full episodes from `stmax eval`'s episode stream, the run's own policy, then the same
@@ -27,6 +30,11 @@ decision costs (the tree's edges x edge steps + the executed step; 1 for the pol
 look-ahead in seconds of control (depth x edge steps x control timestep) and the seconds of the
 evaluation (its first row of a shape includes compiling). The JSON is rewritten after every row,
 so an interrupted sweep keeps what it measured; ``--resume`` skips the rows it already holds.
+
+``--rows`` measures only the grid's rows of those indices (``--list`` prints them), so that shapes
+compile and run side by side in several processes, each with its own ``--out``; ``--report`` of the
+parts with ``--out`` joins them into one file, rows in grid order, each part's header kept under
+``parts``. Joining refuses files of different modes, episodes or grids, and a row held twice.
 """
 
 from __future__ import annotations
@@ -167,6 +175,32 @@ def plot(payload: dict[str, Any], out: pathlib.Path) -> None:
     fig.savefig(out, dpi=110)
 
 
+def join(p: argparse.ArgumentParser, args: argparse.Namespace, files: list[dict[str, Any]]
+         ) -> dict[str, Any]:
+    """The parts ``files`` (one mode) as one payload written to ``args.out``: rows in grid order
+    (the policy alone first, then the default grid's shapes, then any other), each part's header
+    under ``parts``; refused for parts of different episodes or a (run, shape) held twice."""
+    episodes = {f["episodes"] for f in files}
+    if len(episodes) > 1:
+        p.error(f"--report --out: the files hold {sorted(episodes)} episodes; join files of one count")
+    seen: set[tuple[str, str]] = set()
+    for f in files:
+        for r in f["rows"]:
+            key = (r["run"], r["shape"])
+            if key in seen:
+                p.error(f"--report --out: the row {r['shape']!r} of {r['run']} is in two files")
+            seen.add(key)
+    claim_out(args, "lookahead")
+    order = {s.label: i for i, s in enumerate(grid("default"))}
+    rows = [r for f in files for r in f["rows"]]
+    rows.sort(key=lambda r: (r["run"], order.get(r["shape"], len(order))))
+    parts = [{k: v for k, v in f.items() if k != "rows"} for f in files]
+    payload = {**header(None), "episodes": files[0]["episodes"], "mode": files[0]["mode"],
+               "parts": parts, "rows": rows}
+    write_json(args.out, payload)
+    return payload
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dirs", nargs="*", type=pathlib.Path, metavar="RUN_DIR")
@@ -175,12 +209,30 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mode", default="mean", choices=["mean", "sample", "argmax"])
     p.add_argument("--seed", type=int, default=0, help="seed of the episodes (stmax eval --seed)")
     p.add_argument("--grid", default="default", choices=["default", "core", "small"])
+    p.add_argument("--rows", help="comma-separated indices of the grid's rows to measure (--list)")
+    p.add_argument("--list", action="store_true", help="print the grid's rows with their indices")
     p.add_argument("--resume", action="store_true", help="keep the rows --out holds, measure the rest")
     p.add_argument("--report", type=pathlib.Path, nargs="+", metavar="FILE",
                    help="table (and --plot) of the rows of these files, nothing run; one mode")
     p.add_argument("--plot", type=pathlib.Path, metavar="FILE.png", help="return against task steps")
     p.add_argument("--force", action="store_true", help=FORCE_HELP)
     args = p.parse_args(argv)
+    shapes = grid(args.grid)
+    if args.rows is not None:
+        try:
+            picked = sorted({int(i) for i in args.rows.split(",")})
+        except ValueError:
+            p.error(f"--rows {args.rows!r}: give comma-separated row indices (--list prints them)")
+        bad = [i for i in picked if not 0 <= i < len(shapes)]
+        if bad:
+            p.error(f"--rows: no row {bad[0]} in grid {args.grid!r} (rows 0 to {len(shapes) - 1})")
+    else:
+        picked = list(range(len(shapes)))
+    if args.list:
+        for i in picked:
+            print(f"{i:>3}  {shapes[i].factor:<11} {shapes[i].label}")
+        return 0
+    shapes = [shapes[i] for i in picked]
     if args.report:
         import json
 
@@ -189,6 +241,8 @@ def main(argv: list[str] | None = None) -> int:
         if len(modes) > 1:
             p.error(f"--report: the files hold modes {', '.join(sorted(modes))}; give files of one mode")
         payload = {**files[0], "rows": [r for f in files for r in f["rows"]]}
+        if args.out:
+            payload = join(p, args, files)
     else:
         runtime.setup()
         if not args.run_dirs or args.out is None:
@@ -208,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
         done = {(r["run"], r["shape"]) for r in payload["rows"]}
         cache: dict = {}
         for run_dir in args.run_dirs:
-            for shape in grid(args.grid):
+            for shape in shapes:
                 if (str(run_dir), shape.label) in done:
                     continue
                 try:
@@ -229,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.plot:
         plot(payload, args.plot)
         print(f"wrote {args.plot}")
-    if args.out and not args.report:
+    if args.out:
         print(f"wrote {args.out}")
     return 0
 

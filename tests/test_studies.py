@@ -144,3 +144,35 @@ def test_lookahead_report_joins_files_of_one_mode_and_refuses_mixed_modes(tmp_pa
     with pytest.raises(SystemExit):
         lookahead.main(["--report", str(a), str(c)])
     assert "modes argmax, mean" in capsys.readouterr().err
+
+
+def test_lookahead_rows_pick_grid_rows_and_parts_join_in_grid_order(tmp_path, capsys):
+    shapes = lookahead.grid("default")
+    assert lookahead.main(["--list"]) == 0
+    listed = capsys.readouterr().out.splitlines()
+    assert len(listed) == len(shapes) and shapes[5].label in listed[5]
+    with pytest.raises(SystemExit):
+        lookahead.main(["--list", "--rows", str(len(shapes))])
+    assert f"no row {len(shapes)}" in capsys.readouterr().err
+
+    def part(path, idx):
+        rows = [{"run": "runs/w", "task": "walker-walk", "factor": shapes[i].factor,
+                 "shape": shapes[i].label, "mode": "mean", "task_steps_per_decision": 1 + i,
+                 "lookahead_s": 0.0, "return_mean": float(i), "return_std": 1.0,
+                 "return_iqm": float(i), "wall_s": 1.0} for i in idx]
+        path.write_text(json.dumps({"command": f"part {idx}", "mode": "mean", "episodes": 4,
+                                    "rows": rows}))
+        return str(path)
+
+    a, b = part(tmp_path / "a.json", [3, 0]), part(tmp_path / "b.json", [1, 7])
+    out = tmp_path / "all.json"
+    assert lookahead.main(["--report", a, b, "--out", str(out)]) == 0
+    joined = json.loads(out.read_text())
+    assert [r["shape"] for r in joined["rows"]] == [shapes[i].label for i in (0, 1, 3, 7)]
+    assert [q["command"] for q in joined["parts"]] == ["part [3, 0]", "part [1, 7]"]
+    with pytest.raises(SystemExit, match="exists"):  # never overwritten unasked
+        lookahead.main(["--report", a, b, "--out", str(out)])
+    c = part(tmp_path / "c.json", [7])
+    with pytest.raises(SystemExit):
+        lookahead.main(["--report", a, b, c, "--out", str(tmp_path / "x.json")])
+    assert "in two files" in capsys.readouterr().err and not (tmp_path / "x.json").exists()
