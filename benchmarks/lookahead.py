@@ -34,7 +34,7 @@ so an interrupted sweep keeps what it measured; ``--resume`` skips the rows it a
 ``--rows`` measures only the grid's rows of those indices (``--list`` prints them), so that shapes
 compile and run side by side in several processes, each with its own ``--out``; ``--report`` of the
 parts with ``--out`` joins them into one file, rows in grid order, each part's header kept under
-``parts``. Joining refuses files of different modes, episodes or grids, and a row held twice.
+``parts``. Joining refuses files of different modes or episode counts, and a row held twice.
 """
 
 from __future__ import annotations
