@@ -240,9 +240,10 @@ def main(argv: list[str] | None = None) -> int:
         modes = {f["mode"] for f in files}
         if len(modes) > 1:
             p.error(f"--report: the files hold modes {', '.join(sorted(modes))}; give files of one mode")
-        payload = {**files[0], "rows": [r for f in files for r in f["rows"]]}
         if args.out:
             payload = join(p, args, files)
+        else:
+            payload = {**files[0], "rows": [r for f in files for r in f["rows"]]}
     else:
         runtime.setup()
         if not args.run_dirs or args.out is None:
